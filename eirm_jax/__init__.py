@@ -1,0 +1,1 @@
+"""eirm_jax: EIRM-RL in JAX. Importing this package loads neither MuJoCo nor the envs."""

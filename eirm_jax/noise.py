@@ -1,0 +1,165 @@
+"""Sensor-noise model of eq. 15 and the presets of Table I.
+
+A noisy reading is s~ = s + b + e with a per-episode bias b ~ U(b_min, b_max) and per-step
+Gaussian noise e ~ N(0, sigma^2), where sigma ~ U(sigma_min, sigma_max) is itself drawn once per
+episode (SPEC section 4). The four noisy components, in this order, are::
+
+    NOISE_COMPONENTS = ("position_x", "position_y", "linear_velocity", "angular_velocity")
+
+Position bias is drawn per axis as printed and, by default, given a random sign per axis and
+episode (a biased odometry drifts in any direction); `random_sign=False` keeps it positive, as the
+table prints it. Velocity biases keep the printed sign.
+
+Everything here is pure and jittable; presets are plain frozen dataclasses whose arrays are
+NumPy constants, so they can be closed over by jitted code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+NOISE_COMPONENTS = ("position_x", "position_y", "linear_velocity", "angular_velocity")
+POSITION = slice(0, 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseRange:
+    """Bias and standard-deviation ranges of one sensor quantity (one row of Table I)."""
+
+    bias_min: float
+    """Lower end of the uniform per-episode bias."""
+    bias_max: float
+    """Upper end of the uniform per-episode bias."""
+    std_min: float
+    """Lower end of the uniform per-episode noise standard deviation."""
+    std_max: float
+    """Upper end of the uniform per-episode noise standard deviation."""
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if not np.isfinite(value):
+                raise ValueError(f"{field.name}={value!r} must be finite")
+        if self.bias_min > self.bias_max:
+            raise ValueError(f"bias_min={self.bias_min} exceeds bias_max={self.bias_max}")
+        if self.std_min < 0 or self.std_min > self.std_max:
+            raise ValueError(
+                f"need 0 <= std_min <= std_max, got std_min={self.std_min}, std_max={self.std_max}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class NoisePreset:
+    """A named noise setting: one `NoiseRange` per sensor quantity."""
+
+    name: str
+    position: NoiseRange
+    """Position (m), applied to x and y separately."""
+    linear_velocity: NoiseRange
+    """Forward speed (m/s)."""
+    angular_velocity: NoiseRange
+    """Yaw rate (rad/s)."""
+
+    def _rows(self) -> tuple[NoiseRange, ...]:
+        return (self.position, self.position, self.linear_velocity, self.angular_velocity)
+
+    @property
+    def bias_min(self) -> np.ndarray:
+        return np.array([r.bias_min for r in self._rows()], np.float32)
+
+    @property
+    def bias_max(self) -> np.ndarray:
+        return np.array([r.bias_max for r in self._rows()], np.float32)
+
+    @property
+    def std_min(self) -> np.ndarray:
+        return np.array([r.std_min for r in self._rows()], np.float32)
+
+    @property
+    def std_max(self) -> np.ndarray:
+        return np.array([r.std_max for r in self._rows()], np.float32)
+
+    def bias_range(self, random_sign: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The interval the applied bias actually lies in, per component.
+
+        With a random sign the position bias is +-U(b_min, b_max); for the usual b_min = 0 that
+        is U(-b_max, b_max), whose variance (2 b_max)^2 / 12 is what eq. 21 must see. Passing the
+        printed [b_min, b_max] instead would understate the bias variance fourfold.
+        """
+        lo, hi = self.bias_min.copy(), self.bias_max.copy()
+        if random_sign:
+            reach = np.maximum(np.abs(lo[POSITION]), np.abs(hi[POSITION]))
+            lo[POSITION], hi[POSITION] = -reach, reach
+        return lo, hi
+
+
+def _row(bias, std) -> NoiseRange:
+    bias = (bias, bias) if np.isscalar(bias) else bias
+    std = (std, std) if np.isscalar(std) else std
+    return NoiseRange(float(bias[0]), float(bias[1]), float(std[0]), float(std[1]))
+
+
+_PRESETS = {
+    # Table I. "normal" is also test level 0.
+    "normal": NoisePreset("normal", _row(0.0, 0.05), _row(0.0, 0.05), _row(0.0, 0.05)),
+    "high": NoisePreset(
+        "high", _row((0.0, 2.0), (0.05, 0.5)), _row((0.0, 1.0), (0.05, 0.5)),
+        _row((0.0, 0.5), (0.05, 0.1)),
+    ),
+    "level1": NoisePreset("level1", _row(1.5, 0.2), _row(0.5, 0.1), _row(0.2, 0.07)),
+    "level2": NoisePreset("level2", _row(2.0, 0.5), _row(1.0, 0.5), _row(0.5, 0.1)),
+    # Noise-free, for tests and for reading a scene's ground truth.
+    "none": NoisePreset("none", _row(0.0, 0.0), _row(0.0, 0.0), _row(0.0, 0.0)),
+}
+_PRESETS["level0"] = dataclasses.replace(_PRESETS["normal"], name="level0")
+
+PRESET_NAMES = tuple(_PRESETS)
+TEST_LEVELS = ("level0", "level1", "level2")
+
+
+def preset(name: str) -> NoisePreset:
+    """The Table I preset `name`: one of normal, high, level0, level1, level2, none."""
+    if name not in _PRESETS:
+        raise ValueError(f"unknown noise preset {name!r}; choose one of {', '.join(PRESET_NAMES)}")
+    return _PRESETS[name]
+
+
+@struct.dataclass
+class EpisodeNoise:
+    """The systematic part of the noise, drawn once per episode."""
+
+    bias: jax.Array  # (4,) in NOISE_COMPONENTS order
+    std: jax.Array  # (4,)
+
+
+def sample_episode_noise(rng: jax.Array, noise: NoisePreset, random_sign: bool = True
+                         ) -> EpisodeNoise:
+    """Draws b ~ U(b_min, b_max) and sigma ~ U(sigma_min, sigma_max) for one episode (eq. 15)."""
+    k_bias, k_std, k_sign = jax.random.split(rng, 3)
+    u = jax.random.uniform(k_bias, (4,))
+    bias = noise.bias_min + u * (noise.bias_max - noise.bias_min)
+    if random_sign:
+        sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, (4,)), 1.0, -1.0)
+        sign = sign.at[2:].set(1.0)  # velocity biases keep the printed sign
+        bias = bias * sign
+    v = jax.random.uniform(k_std, (4,))
+    std = noise.std_min + v * (noise.std_max - noise.std_min)
+    return EpisodeNoise(bias=bias.astype(jnp.float32), std=std.astype(jnp.float32))
+
+
+def add_noise(rng: jax.Array, values: jax.Array, episode: EpisodeNoise) -> jax.Array:
+    """Returns values + b + e with e ~ N(0, sigma^2) drawn afresh (eq. 15). values: (..., 4)."""
+    eps = jax.random.normal(rng, values.shape, values.dtype) * episode.std
+    return values + episode.bias + eps
+
+
+def add_pixel_noise(rng: jax.Array, image: jax.Array, std: float) -> jax.Array:
+    """Additive Gaussian pixel noise on a float image in [0, 255]; returns uint8."""
+    if std > 0:
+        image = image + std * jax.random.normal(rng, image.shape, image.dtype)
+    return jnp.clip(jnp.round(image), 0, 255).astype(jnp.uint8)

@@ -1,0 +1,64 @@
+"""MJX scenes for goal-reaching UGV navigation: registry, environment, camera, rangefinder.
+
+    import envs
+    env = envs.make("office", image_height=32, image_width=40, noise="high")
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    state = jax.jit(env.step)(state, jnp.zeros(2))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from envs.nav_env import STATE_FIELDS, STATE_SIZE, EnvConfig, NavEnv, State
+from envs.scene import MoverSpec, SceneSpec
+from envs.scenes import BUILTIN_SCENES
+from envs.wrappers import AutoReset
+
+_REGISTRY: dict[str, SceneSpec] = {}
+
+
+def register(spec: SceneSpec, overwrite: bool = False) -> None:
+    """Adds a scene to the registry under `spec.name`."""
+    if spec.name in _REGISTRY and not overwrite:
+        raise ValueError(f"scene {spec.name!r} is already registered")
+    _REGISTRY[spec.name] = spec
+
+
+def registered() -> tuple[str, ...]:
+    """Names of the registered scenes."""
+    return tuple(_REGISTRY)
+
+
+def scene_spec(name: str) -> SceneSpec:
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown scene {name!r}; registered scenes: {', '.join(_REGISTRY)}")
+    return _REGISTRY[name]
+
+
+def default_config() -> EnvConfig:
+    return EnvConfig()
+
+
+def make_config(**overrides) -> EnvConfig:
+    """An `EnvConfig` with `overrides`; unknown names and bad values raise `ValueError`."""
+    allowed = {f.name for f in dataclasses.fields(EnvConfig)}
+    unknown = sorted(set(overrides) - allowed)
+    if unknown:
+        raise ValueError(f"unknown env override(s) {unknown}; allowed: {', '.join(sorted(allowed))}")
+    return dataclasses.replace(EnvConfig(), **overrides)
+
+
+def make(name: str, **overrides) -> NavEnv:
+    """Builds the registered scene `name` with `EnvConfig` fields overridden by keyword."""
+    spec = scene_spec(name)
+    return NavEnv(spec, make_config(**overrides))
+
+
+for _spec in BUILTIN_SCENES:
+    register(_spec)
+
+__all__ = [
+    "AutoReset", "EnvConfig", "MoverSpec", "NavEnv", "STATE_FIELDS", "STATE_SIZE", "SceneSpec",
+    "State", "default_config", "make", "make_config", "register", "registered", "scene_spec",
+]

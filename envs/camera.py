@@ -1,0 +1,81 @@
+"""The fisheye RGB camera: equidistant projection, rendered by ray casting (SPEC section 3).
+
+Camera frame: optical axis +x (the robot's forward), +y to the left, +z up. Image rows run top to
+bottom, columns left to right. The equidistant fisheye maps a pixel at radius r (pixels, from the
+image centre to the pixel centre) to the angle theta = r / f from the optical axis, with
+f = (W / 2) / (fov / 2), so the field of view `fov_deg` spans the full image width, edge to edge.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs.raycast import GEOM_PLANE, RayCaster
+
+BACKGROUND = np.array([196.0, 204.0, 214.0], np.float32)  # ceiling / beyond the walls
+FLOOR_TILE = 0.5  # metres; a chequered floor gives vision a sense of motion and distance
+
+
+def focal_length(width: int, fov_deg: float) -> float:
+    """Pixels per radian of the equidistant model, so that `fov_deg` spans `width` pixels."""
+    return (width / 2.0) / np.deg2rad(fov_deg / 2.0)
+
+
+def fisheye_directions(height: int, width: int, fov_deg: float) -> np.ndarray:
+    """Unit ray directions (H*W, 3) in the camera frame, row-major, optical axis +x."""
+    if height <= 0 or width <= 0:
+        raise ValueError(f"image size must be positive, got height={height}, width={width}")
+    if not 0 < fov_deg < 360:
+        raise ValueError(f"fov_deg={fov_deg} must be in (0, 360)")
+    f = focal_length(width, fov_deg)
+    v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    x_img = u + 0.5 - width / 2.0  # right
+    y_img = v + 0.5 - height / 2.0  # down
+    r = np.hypot(x_img, y_img)
+    theta = r / f
+    phi = np.arctan2(y_img, x_img)
+    dirs = np.stack(
+        [np.cos(theta), -np.sin(theta) * np.cos(phi), -np.sin(theta) * np.sin(phi)], axis=-1
+    )
+    return dirs.reshape(-1, 3).astype(np.float32)
+
+
+def rotate_yaw(vectors: jax.Array, yaw: jax.Array) -> jax.Array:
+    """Rotates (..., 3) vectors about +z by `yaw`."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    return jnp.stack([c * x - s * y, s * x + c * y, z], axis=-1)
+
+
+class FisheyeCamera:
+    """Renders float RGB images in [0, 255] of the geoms `geom_ids` of `model`."""
+
+    def __init__(self, model: mujoco.MjModel, geom_ids, height: int, width: int, fov_deg: float):
+        self.height, self.width, self.fov_deg = int(height), int(width), float(fov_deg)
+        self.caster = RayCaster(model, geom_ids)
+        self.directions = fisheye_directions(self.height, self.width, self.fov_deg)
+        self.colours = np.asarray(model.geom_rgba[:, :3] * 255.0, np.float32)
+        self.is_plane = np.asarray(model.geom_type == GEOM_PLANE)
+
+    def render(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array
+               ) -> jax.Array:
+        """One frame (H, W, 3) float32 from a camera at `position` (3,) heading `yaw`."""
+        dirs = rotate_yaw(jnp.asarray(self.directions), yaw)
+        hit = self.caster.cast(xpos, xmat, position, dirs)
+        found = jnp.isfinite(hit.distance)
+        t = jnp.where(found, hit.distance, 0.0)
+        point = position + t[:, None] * dirs
+        g = jnp.maximum(hit.geom, 0)
+        colour = jnp.asarray(self.colours)[g]
+        # chequered floor: alternate tiles 15 % lighter / darker
+        tile = (jnp.floor(point[:, 0] / FLOOR_TILE) + jnp.floor(point[:, 1] / FLOOR_TILE)) % 2
+        on_floor = jnp.asarray(self.is_plane)[g]
+        colour = colour * jnp.where(on_floor, 0.85 + 0.3 * tile, 1.0)[:, None]
+        # headlight shading (faces turned away are darker) and distance falloff
+        facing = jnp.abs(jnp.sum(hit.normal * dirs, axis=-1))
+        light = (0.35 + 0.65 * facing) / (1.0 + (t / 8.0) ** 2)
+        rgb = jnp.where(found[:, None], colour * light[:, None], jnp.asarray(BACKGROUND))
+        return rgb.reshape(self.height, self.width, 3)

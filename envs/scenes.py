@@ -1,0 +1,97 @@
+"""The three scenes of the paper (Fig. 3) as `SceneSpec`s, and the layout numbers they share
+with `xml/generate.py`, which imports them from here so the XML and the description agree."""
+
+from __future__ import annotations
+
+from envs.scene import MoverSpec, SceneSpec
+
+WALL_THICKNESS = 0.1
+
+# Canteen pedestrian lanes (xmin, xmax, ymin, ymax) and walking axis.
+CANTEEN_LANES = (
+    ((-5.4, 4.4, -0.9, 0.9), "x"),    # central aisle
+    ((-5.4, 4.4, -0.9, 0.9), "x"),
+    ((-5.4, 4.4, 3.35, 4.55), "x"),   # north aisle
+    ((-5.4, 4.4, -4.55, -3.35), "x"),  # south aisle
+    ((-2.9, -2.6, -4.5, 4.5), "y"),   # west cross aisle
+    ((2.6, 2.9, -4.5, 4.5), "y"),     # east cross aisle
+)
+
+# Maze: a grid of cells with irregular column widths and row heights (m, west to east and south
+# to north), centred on the origin. A corridor is a cell size minus one wall thickness: 0.9-1.2 m
+# along the route, 0.6 m in the dead-end column. Passages join (column, row) cells; they form a
+# spanning tree, so the route from the entrance cell (0, 0) to the goal cell (4, 3) is unique and
+# turns six times, and every other passage is a dead end or a blind corner.
+MAZE_COLUMNS = (1.3, 1.1, 1.3, 1.0, 1.3, 0.7)
+MAZE_ROWS = (1.3, 1.1, 1.3, 1.2)
+MAZE_ROUTE = ((0, 0), (1, 0), (2, 0), (2, 1), (1, 1), (1, 2), (2, 2), (3, 2), (3, 3), (4, 3))
+MAZE_BRANCHES = (
+    ((1, 1), (0, 1)), ((0, 1), (0, 2)), ((0, 2), (0, 3)), ((0, 3), (1, 3)), ((1, 3), (2, 3)),
+    ((2, 0), (3, 0)), ((3, 0), (4, 0)), ((4, 0), (4, 1)), ((4, 1), (3, 1)), ((4, 1), (5, 1)),
+    ((5, 1), (5, 0)), ((3, 2), (4, 2)), ((4, 2), (5, 2)), ((4, 3), (5, 3)),
+)
+
+
+def maze_grid_lines() -> tuple[list[float], list[float]]:
+    """x of the column boundaries and y of the row boundaries (the wall centre lines)."""
+    xs, ys = [0.0], [0.0]
+    for c in MAZE_COLUMNS:
+        xs.append(xs[-1] + c)
+    for r in MAZE_ROWS:
+        ys.append(ys[-1] + r)
+    return [x - xs[-1] / 2 for x in xs], [y - ys[-1] / 2 for y in ys]
+
+
+def maze_cell(col: int, row: int) -> tuple[float, float, float, float]:
+    """The free interior (xmin, xmax, ymin, ymax) of a maze cell."""
+    xs, ys = maze_grid_lines()
+    t = WALL_THICKNESS / 2
+    return (xs[col] + t, xs[col + 1] - t, ys[row] + t, ys[row + 1] - t)
+
+
+def maze_mover_lanes() -> tuple[tuple[tuple[float, float, float, float], str], ...]:
+    """Three moving obstacles (radius 0.12 m), each turning back at its corridor's end walls: one
+    on the route, hugging the north wall of the row-2 corridor (cells 1-2) so that 0.9 m stay free
+    beside it, and one in each of the row-0 (cells 3-4) and column-0 (rows 1-3) dead ends."""
+    xs, ys = maze_grid_lines()
+    t = WALL_THICKNESS / 2 + 0.15
+    mid = lambda a, b: (a + b) / 2  # noqa: E731
+    north = ys[3] - WALL_THICKNESS / 2 - 0.17
+    row2 = ((xs[1] + t, xs[3] - t, north, north), "x")
+    row0 = ((xs[3] + t, xs[5] - t, mid(ys[0], ys[1]), mid(ys[0], ys[1])), "x")
+    col0 = ((mid(xs[0], xs[1]), mid(xs[0], xs[1]), ys[1] + t, ys[4] - t), "y")
+    return (row2, row0, col0)
+
+
+OFFICE = SceneSpec(
+    name="office",
+    xml="office.xml",
+    description="static office (Fig. 3a): 12 desks, 12 chairs, cabinets, plants, a partition",
+    alert_limit=0.5,
+    dynamic=False,
+)
+
+CANTEEN = SceneSpec(
+    name="canteen",
+    xml="canteen.xml",
+    description="dynamic canteen (Fig. 3b): 8 tables with benches, a counter, 6 pedestrians",
+    alert_limit=0.3,
+    dynamic=True,
+    movers=tuple(MoverSpec(lane=lane, axis=axis) for lane, axis in CANTEEN_LANES),
+)
+
+MAZE = SceneSpec(
+    name="maze",
+    xml="maze.xml",
+    description="unseen maze (Fig. 3c): corridors 0.6-1.2 m, six turns, 3 moving obstacles",
+    alert_limit=0.3,
+    dynamic=True,
+    training=False,
+    start_region=maze_cell(0, 0),
+    goal_region=maze_cell(*MAZE_ROUTE[-1]),
+    min_start_goal_distance=3.0,
+    movers=tuple(MoverSpec(lane=lane, axis=axis, speed_range=(0.3, 0.8))
+                 for lane, axis in maze_mover_lanes()),
+)
+
+BUILTIN_SCENES = (OFFICE, CANTEEN, MAZE)
