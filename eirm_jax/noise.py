@@ -85,15 +85,19 @@ class NoisePreset:
         return np.array([r.std_max for r in self._rows()], np.float32)
 
     def bias_range(self, random_sign: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """The interval the applied bias actually lies in, per component.
+        """The interval eq. 21 must be given so that ||b_max - b_min||^2 / 12 is the variance of
+        the bias actually applied, per component.
 
-        With a random sign the position bias is +-U(b_min, b_max); for the usual b_min = 0 that
-        is U(-b_max, b_max), whose variance (2 b_max)^2 / 12 is what eq. 21 must see. Passing the
-        printed [b_min, b_max] instead would understate the bias variance fourfold.
+        Without a random sign that is [b_min, b_max] as printed. With one, the position bias is
+        s * U(b_min, b_max), s = +-1, whose variance E[b^2] = (b_min^2 + b_min b_max + b_max^2)/3
+        equals that of U(-c, c) with c^2 = b_min^2 + b_min b_max + b_max^2. For the usual b_min = 0
+        (the `high` preset) c = b_max and U(-c, c) is exactly the applied distribution; passing
+        the printed [0, b_max] instead would understate the bias variance fourfold.
         """
         lo, hi = self.bias_min.copy(), self.bias_max.copy()
         if random_sign:
-            reach = np.maximum(np.abs(lo[POSITION]), np.abs(hi[POSITION]))
+            a, b = lo[POSITION], hi[POSITION]
+            reach = np.sqrt(a * a + a * b + b * b)
             lo[POSITION], hi[POSITION] = -reach, reach
         return lo, hi
 

@@ -15,12 +15,11 @@ geom type.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from flax import struct
 
 INF = jnp.float32(jnp.inf)
 _EPS = 1e-9
@@ -32,7 +31,7 @@ GEOM_BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
 SUPPORTED = {GEOM_PLANE: "plane", GEOM_SPHERE: "sphere", GEOM_CAPSULE: "capsule", GEOM_BOX: "box"}
 
 
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class Hit:
     """Result of casting R rays: distance (inf when nothing is hit), geom id (-1), normal."""
 

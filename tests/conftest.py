@@ -1,0 +1,19 @@
+"""Shared test settings: CPU only, small images, few environments, few compilations."""
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ.get("EIRM_JAX_CACHE", "/tmp/eirm-jax-cache"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+SMALL = dict(image_height=12, image_width=16, num_range_rays=32)
+
+
+@pytest.fixture(scope="session")
+def small_overrides():
+    return dict(SMALL)

@@ -1,0 +1,191 @@
+"""Conformance of every registered scene, and the task's behaviour (collision, success, walkers).
+
+Each scene compiles one vmapped auto-reset `reset` and one `step` (batch of 4, small images); the
+behaviour tests reuse those compiled functions on edited states, so the file costs six
+compilations in all.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.nav_env import STATE_SIZE
+
+BATCH = 4
+MAX_STEPS = 3
+
+
+class Compiled:
+    def __init__(self, scene, overrides):
+        self.env = envs.make(scene, noise="high", max_steps=MAX_STEPS, **overrides)
+        self.wrapped = envs.AutoReset(self.env)
+        self.reset = jax.jit(jax.vmap(self.wrapped.reset))
+        self.step = jax.jit(jax.vmap(self.wrapped.step))
+
+    def fresh(self, seed=0):
+        return self.reset(jax.random.split(jax.random.PRNGKey(seed), BATCH))
+
+
+_CACHE = {}
+
+
+def compiled(scene, overrides) -> Compiled:
+    if scene not in _CACHE:
+        _CACHE[scene] = Compiled(scene, overrides)
+    return _CACHE[scene]
+
+
+def _finite(tree):
+    for leaf in jax.tree.leaves(tree):
+        leaf = np.asarray(leaf)
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf)), "non-finite value"
+
+
+@pytest.mark.parametrize("scene", envs.registered())
+def test_conformance(scene, small_overrides):
+    c = compiled(scene, small_overrides)
+    h, w = small_overrides["image_height"], small_overrides["image_width"]
+    state = c.fresh()
+    assert state.obs["image"].shape == (BATCH, 3, h, w, 3)
+    assert state.obs["image"].dtype == jnp.uint8
+    assert state.obs["state"].shape == (BATCH, STATE_SIZE)
+    assert state.obs["state"].dtype == jnp.float32
+    assert c.env.observation_size == {"image": (3, h, w, 3), "state": (STATE_SIZE,)}
+    # a fresh stack repeats its first frame
+    img = np.asarray(state.obs["image"])
+    assert np.array_equal(img[:, 0], img[:, 1]) and np.array_equal(img[:, 1], img[:, 2])
+    assert img.std() > 5.0, "image is (nearly) constant"
+    assert np.all(np.asarray(state.done) == 0)
+    rng = np.random.default_rng(0)
+    seen_first = np.zeros(BATCH, bool)
+    for t in range(MAX_STEPS + 2):
+        action = jnp.asarray(rng.uniform(-1, 1, (BATCH, 2)), jnp.float32)
+        prev = state
+        state = c.step(state, action)
+        _finite((state.obs["state"], state.reward, state.cost, state.metrics, state.info["true_state"]))
+        for key in ("reward", "cost", "done"):
+            assert getattr(state, key).shape == (BATCH,)
+        assert set(np.unique(np.asarray(state.cost))) <= {0.0, 1.0}
+        img = np.asarray(state.obs["image"])
+        first = np.asarray(state.info["first"]) > 0
+        was_done = np.asarray(prev.done) > 0
+        np.testing.assert_array_equal(first, was_done)  # the call after done starts anew
+        seen_first |= first
+        # frames shift by one between steps of the same episode
+        cont = ~first
+        np.testing.assert_array_equal(img[cont, :2], np.asarray(prev.obs["image"])[cont, 1:])
+        assert np.all(np.asarray(state.info["step"])[first] == 0)
+        # an episode ends by success, collision or truncation at MAX_STEPS, never two ways
+        done = np.asarray(state.done) > 0
+        trunc = np.asarray(state.info["truncation"]) > 0
+        term = (np.asarray(state.metrics["success"]) + np.asarray(state.metrics["collision"])) > 0
+        np.testing.assert_array_equal(done, trunc | term)
+        assert not np.any(trunc & term)
+        assert np.all(np.asarray(state.info["step"])[trunc] == MAX_STEPS)
+    assert seen_first.all(), "auto-reset never happened within MAX_STEPS + 2 calls"
+    # images differ between environments (different poses)
+    assert not np.array_equal(img[0, -1], img[1, -1])
+
+
+def _edit(state, **info_updates):
+    info = dict(state.info)
+    info.update(info_updates)
+    return state.replace(info=info)
+
+
+def _place(state, x, y, yaw):
+    qpos = state.data.qpos.at[:, 0].set(x).at[:, 1].set(y).at[:, 2].set(yaw)
+    qvel = jnp.zeros_like(state.data.qvel)
+    return state.replace(data=state.data.replace(qpos=qpos, qvel=qvel))
+
+
+def test_drive_into_wall(small_overrides):
+    """Facing the office's east wall 0.2 m away, full speed ahead: collision, C2, termination."""
+    c = compiled("office", small_overrides)
+    state = c.fresh(1)
+    hl = c.env.chassis_half[0]
+    state = _place(state, 4.95 - hl - 0.2, 0.0, 0.0)
+    state = _edit(state, goal=jnp.tile(jnp.array([-3.0, 0.0]), (BATCH, 1)))
+    full_ahead = jnp.tile(jnp.array([1.0, 0.0]), (BATCH, 1))
+    hits = np.zeros(BATCH, bool)
+    for _ in range(3):
+        state = c.step(state, full_ahead)
+        col = np.asarray(state.metrics["collision"]) > 0
+        if col.any():
+            np.testing.assert_allclose(np.asarray(state.metrics["reward/collision"])[col], -100)
+            assert np.all(np.asarray(state.done)[col] == 1)
+            assert np.all(np.asarray(state.info["truncation"])[col] == 0)
+            assert np.all(np.asarray(state.cost)[col] == 1)
+            hits |= col
+        if hits.all():
+            break
+    assert hits.all()
+
+
+def test_standing_at_goal_succeeds(small_overrides):
+    c = compiled("office", small_overrides)
+    state = c.fresh(2)
+    state = _place(state, 0.0, 0.0, 0.3)
+    state = _edit(state, goal=jnp.tile(jnp.array([0.2, 0.1]), (BATCH, 1)))
+    stop = jnp.tile(jnp.array([-1.0, 0.0]), (BATCH, 1))  # v = 0, w = 0
+    state = c.step(state, stop)
+    assert np.all(np.asarray(state.metrics["success"]) == 1)
+    np.testing.assert_allclose(np.asarray(state.metrics["reward/success"]), 100.0)
+    assert np.all(np.asarray(state.metrics["collision"]) == 0)
+    assert np.all(np.asarray(state.done) == 1) and np.all(np.asarray(state.info["truncation"]) == 0)
+    np.testing.assert_allclose(np.asarray(state.reward), 100.0, atol=0.05)  # v = w = 0, no progress
+
+
+def test_noisy_state_features(small_overrides):
+    """dd and dphi (eq. 7-8) are computed from the noisy position; true_state from the truth."""
+    c = compiled("office", small_overrides)
+    state = c.step(c.fresh(3), jnp.zeros((BATCH, 2)))
+    s, t = np.asarray(state.obs["state"]), np.asarray(state.info["true_state"])
+    goal = np.asarray(state.info["goal"])
+    for vec, pos in ((s, s[:, 2:4]), (t, np.asarray(state.metrics["true_position"]))):
+        np.testing.assert_allclose(vec[:, 0], np.linalg.norm(goal - pos, axis=1) / c.env.d_max,
+                                   rtol=1e-5)
+        yaw = np.arctan2(vec[:, 5], vec[:, 4])
+        ang = np.arctan2(goal[:, 1] - pos[:, 1], goal[:, 0] - pos[:, 0]) - yaw
+        np.testing.assert_allclose(vec[:, 1], np.angle(np.exp(1j * ang)) / np.pi, atol=1e-5)
+    np.testing.assert_allclose(s[:, 2:4], np.asarray(state.metrics["noisy_position"]))
+    assert np.all(np.abs(s[:, 2:4] - t[:, 2:4]) > 0)  # noise is applied
+
+
+def test_pedestrians_walk_at_drawn_speeds(small_overrides):
+    c = compiled("canteen", small_overrides)
+    state = c.fresh(4)
+    speed = np.linalg.norm(np.asarray(state.info["movers"].velocity), axis=-1)
+    assert np.all((speed >= 0.5) & (speed <= 1.5))
+    p0 = np.asarray(state.info["movers"].position)
+    stop = jnp.tile(jnp.array([-1.0, 0.0]), (BATCH, 1))
+    state = c.step(state, stop)
+    p1 = np.asarray(state.info["movers"].position)
+    moved = np.linalg.norm(p1 - p0, axis=-1)
+    v1 = np.asarray(state.info["movers"].velocity)
+    unreflected = np.all(np.sign(v1) == np.sign(np.asarray(c.fresh(4).info["movers"].velocity)), -1)
+    np.testing.assert_allclose(moved[unreflected], speed[unreflected] * 0.1, rtol=1e-4)
+    # the simulated capsules follow the walkers
+    geo = c.env.geometry
+    xpos = np.asarray(state.data.geom_xpos)[:, geo.mover_geoms, :2]
+    np.testing.assert_allclose(xpos, p1, atol=1e-5)
+
+
+def test_bad_names_and_overrides():
+    with pytest.raises(ValueError, match="unknown scene 'nope'.*office"):
+        envs.make("nope")
+    with pytest.raises(ValueError, match="unknown env override.*colour"):
+        envs.make("office", colour="red")
+    with pytest.raises(ValueError, match="image_height=0"):
+        envs.make("office", image_height=0)
+    with pytest.raises(ValueError, match="noise='loud'.*normal"):
+        envs.make("office", noise="loud")
+    with pytest.raises(ValueError, match="fov_deg=400"):
+        envs.make("office", fov_deg=400)
+    with pytest.raises(ValueError, match="min_start_goal_distance=100"):
+        envs.make("office", min_start_goal_distance=100, image_height=4, image_width=4)
+    with pytest.raises(ValueError, match="already registered"):
+        envs.register(envs.scene_spec("office"))

@@ -1,0 +1,74 @@
+"""Table I presets and the eq. 15 sampler: statistics from many draws."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eirm_jax import noise
+
+TABLE_I = {  # (bias_min, bias_max, std_min, std_max) for position, linear, angular
+    "normal": [(0, 0, 0.05, 0.05)] * 3,
+    "high": [(0, 2, 0.05, 0.5), (0, 1, 0.05, 0.5), (0, 0.5, 0.05, 0.1)],
+    "level0": [(0, 0, 0.05, 0.05)] * 3,
+    "level1": [(1.5, 1.5, 0.2, 0.2), (0.5, 0.5, 0.1, 0.1), (0.2, 0.2, 0.07, 0.07)],
+    "level2": [(2, 2, 0.5, 0.5), (1, 1, 0.5, 0.5), (0.5, 0.5, 0.1, 0.1)],
+}
+
+
+@pytest.mark.parametrize("name", sorted(TABLE_I))
+def test_preset_values(name):
+    p = noise.preset(name)
+    rows = [p.position, p.linear_velocity, p.angular_velocity]
+    for row, ref in zip(rows, TABLE_I[name]):
+        assert (row.bias_min, row.bias_max, row.std_min, row.std_max) == pytest.approx(ref)
+
+
+def test_unknown_preset():
+    with pytest.raises(ValueError, match="bogus.*normal, high"):
+        noise.preset("bogus")
+
+
+@pytest.mark.parametrize("name", ["high", "level1", "level2", "normal"])
+@pytest.mark.parametrize("random_sign", [True, False])
+def test_episode_and_step_statistics(name, random_sign):
+    p = noise.preset(name)
+    n = 20000
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    episodes = jax.vmap(lambda k: noise.sample_episode_noise(k, p, random_sign))(keys)
+    bias, std = np.asarray(episodes.bias), np.asarray(episodes.std)
+    lo, hi = p.bias_min, p.bias_max
+    mag = np.abs(bias) if random_sign else bias
+    np.testing.assert_allclose(mag.mean(0), (lo + hi) / 2, atol=0.02)
+    np.testing.assert_allclose(mag.std(0), (hi - lo) / np.sqrt(12), atol=0.02)
+    np.testing.assert_allclose(std.mean(0), (p.std_min + p.std_max) / 2, atol=0.01)
+    assert np.all(std >= p.std_min - 1e-6) and np.all(std <= p.std_max + 1e-6)
+    if random_sign and hi[0] > 0:
+        assert 0.45 < (bias[:, :2] > 0).mean() < 0.55  # position sign is random per axis
+    assert np.all(bias[:, 2:] >= 0)  # velocity biases keep the printed sign
+    # per-step noise: residual after removing the bias has the episode's sigma
+    values = jnp.ones((n, 4))
+    noisy = jax.vmap(noise.add_noise)(jax.random.split(jax.random.PRNGKey(2), n), values,
+                                      episodes)
+    z = (np.asarray(noisy) - 1.0 - bias) / np.maximum(std, 1e-9)
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=0.03)
+    np.testing.assert_allclose(z.std(0), 1.0, atol=0.03)
+    # eq. 21 sees the range the bias actually lies in
+    blo, bhi = p.bias_range(random_sign)
+    np.testing.assert_allclose(((bhi - blo) ** 2 / 12)[:2], bias[:, :2].var(0), rtol=0.05,
+                               atol=1e-4)
+
+
+def test_pixel_noise():
+    img = jnp.full((64, 64, 3), 100.0)
+    out = np.asarray(noise.add_pixel_noise(jax.random.PRNGKey(0), img, 5.0))
+    assert out.dtype == np.uint8
+    assert abs(out.mean() - 100) < 0.2 and abs(out.std() - 5.0) < 0.2
+    assert np.all(np.asarray(noise.add_pixel_noise(jax.random.PRNGKey(0), img, 0.0)) == 100)
+
+
+def test_bad_ranges():
+    with pytest.raises(ValueError, match="bias_min"):
+        noise.NoiseRange(1.0, 0.0, 0.1, 0.1)
+    with pytest.raises(ValueError, match="std_min"):
+        noise.NoiseRange(0.0, 0.0, -0.1, 0.1)
