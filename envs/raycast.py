@@ -7,7 +7,8 @@ of `mjx.ray` vmapped over pixels because it also returns the surface normal (for
 fixed subset of geoms chosen at construction (the robot's own body is never in it), and is written
 so that XLA fuses the whole rays x geoms test into one reduction: every quantity is an explicit
 (rays, geoms) array of scalars, never a (rays, geoms, 3) array reduced over its last axis, which
-XLA would materialise (3.5x slower on CPU, measured).
+XLA would materialise (3.5x slower on CPU, measured). Per-geom quantities that do not depend on
+the ray (the origin in each geom's frame) are computed once per geom, not per ray.
 
 Geom subsets are static (NumPy index arrays), so each caster compiles to straight-line code per
 geom type.
@@ -40,22 +41,35 @@ class Hit:
     normal: jax.Array  # (R, 3) world-frame outward unit normal (zeros on a miss)
 
 
-def _local(xpos, xmat, ids, origins, dirs):
-    """Ray origins and directions in each geom's frame, as lists of (R, G) component arrays."""
-    p = xpos[ids]  # (G, 3)
-    m = xmat[ids]  # (G, 3, 3); local = m^T (world - p)
-    ox, oy, oz = (origins[:, k:k + 1] - p[None, :, k] for k in range(3))  # (R, G)
-    dx, dy, dz = (dirs[:, k:k + 1] for k in range(3))  # (R, 1)
-    o = [ox * m[None, :, 0, i] + oy * m[None, :, 1, i] + oz * m[None, :, 2, i] for i in range(3)]
-    d = [dx * m[None, :, 0, i] + dy * m[None, :, 1, i] + dz * m[None, :, 2, i] for i in range(3)]
-    return o, d
+def _origin_local(xpos, xmat, ids, origin):
+    """The ray origin in each geom's frame: three (G,) arrays (one origin for all rays)."""
+    rel = origin[None, :] - xpos[ids]  # (G, 3)
+    m = xmat[ids]
+    return [rel[:, 0] * m[:, 0, i] + rel[:, 1] * m[:, 1, i] + rel[:, 2] * m[:, 2, i]
+            for i in range(3)]
 
 
-def _box(size, o, d):
+def _dirs_local(xmat, ids, dirs):
+    """Ray directions in each geom's frame: three (R, G) arrays."""
+    m = xmat[ids]
+    dx, dy, dz = (dirs[:, k:k + 1] for k in range(3))
+    return [dx * m[None, :, 0, i] + dy * m[None, :, 1, i] + dz * m[None, :, 2, i]
+            for i in range(3)]
+
+
+def _dirs_upright(xmat, ids, dirs):
+    """Directions in the frames of geoms rotated about z only: x, y are (R, G), z stays (R, 1)."""
+    c, s = xmat[ids][:, 0, 0], xmat[ids][:, 1, 0]
+    dx, dy, dz = (dirs[:, k:k + 1] for k in range(3))
+    return [dx * c[None] + dy * s[None], dy * c[None] - dx * s[None], dz]
+
+
+def _slab(size, o, d):
+    """Ray-box distance by the slab method; o (G,) per axis, d (R, G) or (R, 1) per axis."""
     tn = -INF
     tf = INF
     for i in range(3):
-        s = size[None, :, i]
+        s = size[:, i]
         inv = 1.0 / jnp.where(jnp.abs(d[i]) < _EPS, _EPS, d[i])
         t1 = (-s - o[i]) * inv
         t2 = (s - o[i]) * inv
@@ -69,52 +83,51 @@ def _quadratic_first(a, b, c):
     """Smallest t >= 0 solving a t^2 + 2 b t + c = 0, inf when none."""
     disc = b * b - a * c
     root = jnp.sqrt(jnp.maximum(disc, 0.0))
-    a_safe = jnp.where(jnp.abs(a) < _EPS, _EPS, a)
-    t0 = (-b - root) / a_safe
-    t1 = (-b + root) / a_safe
-    ok = disc >= 0
+    inv_a = 1.0 / jnp.where(jnp.abs(a) < _EPS, _EPS, a)
+    t0 = (-b - root) * inv_a
+    t1 = (-b + root) * inv_a
     t = jnp.where(t0 >= 0, t0, t1)
-    return jnp.where(ok & (t >= 0), t, INF)
+    return jnp.where((disc >= 0) & (t >= 0), t, INF)
 
 
 def _sphere_at(radius, o, d, zc):
+    """Rays of unit direction against spheres of `radius` centred at local (0, 0, zc)."""
     oz = o[2] - zc
-    a = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     b = o[0] * d[0] + o[1] * d[1] + oz * d[2]
     c = o[0] * o[0] + o[1] * o[1] + oz * oz - radius * radius
-    return _quadratic_first(a, b, c)
+    return _quadratic_first(1.0, b, c)
 
 
 def _capsule(size, o, d):
-    r = size[None, :, 0]
-    h = size[None, :, 1]
+    """Capsules along their local z; o (G,) per axis, d (R, G) or (R, 1) per axis."""
+    r, h = size[:, 0], size[:, 1]
     a = d[0] * d[0] + d[1] * d[1]
     b = o[0] * d[0] + o[1] * d[1]
     c = o[0] * o[0] + o[1] * o[1] - r * r
     t = _quadratic_first(a, b, c)
     t = jnp.where(jnp.abs(o[2] + t * d[2]) <= h, t, INF)
-    for zc in (h, -h):
+    for zc, top in ((h, True), (-h, False)):
         ts = _sphere_at(r, o, d, zc)
         z = o[2] + ts * d[2]
-        on_cap = jnp.where(zc > 0, z >= zc, z <= zc)
+        on_cap = (z >= zc) if top else (z <= zc)
         t = jnp.minimum(t, jnp.where(on_cap, ts, INF))
     return t
 
 
 def _sphere(size, o, d):
-    return _sphere_at(size[None, :, 0], o, d, 0.0)
+    return _sphere_at(size[:, 0], o, d, 0.0)
 
 
 def _plane(size, o, d):
     t = -o[2] / jnp.where(jnp.abs(d[2]) < _EPS, -_EPS, d[2])
     hit = (d[2] < -_EPS) & (t >= 0)  # only the front face (+z side) is solid, as in MuJoCo
     for i in range(2):
-        s = size[None, :, i]
+        s = size[:, i]
         hit &= (s <= 0) | (jnp.abs(o[i] + t * d[i]) <= s)
     return jnp.where(hit, t, INF)
 
 
-_TESTS = {GEOM_BOX: _box, GEOM_CAPSULE: _capsule, GEOM_SPHERE: _sphere, GEOM_PLANE: _plane}
+_TESTS = {GEOM_BOX: _slab, GEOM_CAPSULE: _capsule, GEOM_SPHERE: _sphere, GEOM_PLANE: _plane}
 
 
 def _min_with_index(t, ids):
@@ -125,17 +138,34 @@ def _min_with_index(t, ids):
         first = ta <= tb
         return jnp.where(first, ta, tb), jnp.where(first, ia, ib)
 
+    t = jnp.broadcast_to(t, (t.shape[0], ids.size))
     idx = jnp.broadcast_to(jnp.asarray(ids, jnp.int32)[None, :], t.shape)
     return jax.lax.reduce((t, idx), (INF, jnp.int32(-1)), pick, (1,))
 
 
+def _upright_geoms(model: mujoco.MjModel, geom_ids: np.ndarray) -> np.ndarray:
+    """Which geoms can never tilt: on static or mocap bodies and rotated about z only (their
+    local z axis is world z). The env moves mocap bodies only in position."""
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    body = model.geom_bodyid[geom_ids]
+    fixed = (model.body_weldid[body] == 0) | (model.body_mocapid[body] >= 0)
+    zz = data.geom_xmat.reshape(-1, 3, 3)[geom_ids, 2, 2]
+    return fixed & (np.abs(zz) > 1.0 - 1e-6)
+
+
 class RayCaster:
-    """Casts rays against a fixed subset of a model's geoms.
+    """Casts rays from one origin against a fixed subset of a model's geoms.
 
     Args:
-      model: the compiled `mujoco.MjModel` (only geom types and sizes are read here).
+      model: the compiled `mujoco.MjModel` (geom types and sizes are read here).
       geom_ids: ids of the geoms the rays may hit. Types other than box, capsule, sphere and
         plane raise `ValueError` (MJX's own ray caster silently skips cylinders).
+
+    Geoms that can never tilt (static or mocap, rotated about z only: every obstacle of the
+    built-in scenes) take a cheaper test: their local z is world z, so the z-slab of a box needs
+    one division per ray instead of one per ray and geom, and a vertical capsule is
+    rotation-invariant about its axis. Other geoms take the general test. Both are exact.
     """
 
     def __init__(self, model: mujoco.MjModel, geom_ids):
@@ -146,7 +176,13 @@ class RayCaster:
             names = [mujoco.mjtGeom(t).name for t in bad]
             raise ValueError(f"ray casting supports box, capsule, sphere, plane; got {names}")
         self.geom_ids = geom_ids
-        self.by_type = {t: geom_ids[types == t] for t in SUPPORTED if np.any(types == t)}
+        upright = _upright_geoms(model, geom_ids)
+        self.groups = []  # (type, upright, ids)
+        for t in SUPPORTED:
+            for up in (True, False):
+                sel = (types == t) & (upright == up)
+                if np.any(sel):
+                    self.groups.append((t, up and t in (GEOM_BOX, GEOM_CAPSULE), geom_ids[sel]))
         self._size = np.asarray(model.geom_size, np.float32)
         self._type = np.asarray(model.geom_type, np.int32)
 
@@ -154,20 +190,30 @@ class RayCaster:
     def num_geoms(self) -> int:
         return int(self.geom_ids.size)
 
-    def distance(self, xpos: jax.Array, xmat: jax.Array, origins: jax.Array, dirs: jax.Array
+    def distance(self, xpos: jax.Array, xmat: jax.Array, origin: jax.Array, dirs: jax.Array
                  ) -> tuple[jax.Array, jax.Array]:
         """Nearest hit along each ray: (distance (R,), geom id (R,)); inf / -1 on a miss.
 
-        xpos (ngeom, 3) and xmat (ngeom, 3, 3) are MJX's `geom_xpos` / `geom_xmat`; origins
-        (R, 3) or (3,); dirs (R, 3), unit length.
+        xpos (ngeom, 3) and xmat (ngeom, 3, 3) or (ngeom, 9) are MJX's `geom_xpos` /
+        `geom_xmat`; origin (3,), shared by all rays; dirs (R, 3), unit length.
         """
         dirs = jnp.asarray(dirs, jnp.float32)
-        origins = jnp.broadcast_to(jnp.asarray(origins, jnp.float32), dirs.shape)
-        xmat = jnp.reshape(xmat, (-1, 3, 3))
+        origin = jnp.asarray(origin, jnp.float32)
+        xpos = jnp.asarray(xpos, jnp.float32)
+        xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 3, 3))
         best_t = jnp.full(dirs.shape[:1], INF)
         best_id = jnp.full(dirs.shape[:1], -1, jnp.int32)
-        for gtype, ids in self.by_type.items():
-            o, d = _local(xpos, xmat, ids, origins, dirs)
+        for gtype, upright, ids in self.groups:
+            o = _origin_local(xpos, xmat, ids, origin)
+            if upright and gtype == GEOM_CAPSULE:
+                # symmetric about its axis: world x, y serve as local x, y
+                rel = origin[None, :] - xpos[ids]
+                o = [rel[:, 0], rel[:, 1], rel[:, 2]]
+                d = [dirs[:, k:k + 1] for k in range(3)]
+            elif upright:
+                d = _dirs_upright(xmat, ids, dirs)
+            else:
+                d = _dirs_local(xmat, ids, dirs)
             t = _TESTS[gtype](jnp.asarray(self._size[ids]), o, d)
             t_min, id_min = _min_with_index(t, ids)
             closer = t_min < best_t
@@ -177,7 +223,8 @@ class RayCaster:
 
     def normal(self, xpos, xmat, points, geom):
         """World-frame outward normal at hit `points` (R, 3) on geoms `geom` (R,)."""
-        xmat = jnp.reshape(xmat, (-1, 3, 3))
+        xpos = jnp.asarray(xpos, jnp.float32)
+        xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 3, 3))
         g = jnp.maximum(geom, 0)
         p, m = xpos[g], xmat[g]  # (R, 3), (R, 3, 3)
         local = jnp.einsum("rji,rj->ri", m, points - p)
@@ -199,9 +246,8 @@ class RayCaster:
         world = jnp.einsum("rij,rj->ri", m, n)
         return jnp.where((geom >= 0)[:, None], world, 0.0)
 
-    def cast(self, xpos, xmat, origins, dirs) -> Hit:
-        """Distances, geom ids and normals for R rays."""
-        t, g = self.distance(xpos, xmat, origins, dirs)
-        origins = jnp.broadcast_to(jnp.asarray(origins, jnp.float32), jnp.shape(dirs))
-        points = origins + jnp.where(jnp.isfinite(t), t, 0.0)[:, None] * dirs
+    def cast(self, xpos, xmat, origin, dirs) -> Hit:
+        """Distances, geom ids and normals for R rays from one origin."""
+        t, g = self.distance(xpos, xmat, origin, dirs)
+        points = origin + jnp.where(jnp.isfinite(t), t, 0.0)[:, None] * dirs
         return Hit(distance=t, geom=g, normal=self.normal(xpos, xmat, points, g))

@@ -1,0 +1,120 @@
+"""Environment throughput: env steps/s with and without the camera, compile times, render share.
+
+    python experiments/bench_env.py --scene office --num-envs 1,16 --steps 50
+    python experiments/bench_env.py --scene office --num-envs 1,256,1024,4096   # on a GPU
+
+Each measurement runs `--steps` auto-reset steps of N environments inside one jitted
+`lax.scan` (random actions), after a warm-up call, and reports the median of `--repeats` timed
+calls. "render share" is the time of rendering N frames alone (the same camera on the same
+states) over the time of a full step. Prints a Markdown table and writes JSON to `--json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+import envs  # noqa: E402
+
+
+def _timed(fn, *args, repeats):
+    out = fn(*args)
+    jax.block_until_ready(out)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int, repeats: int,
+          noise: str):
+    env = envs.AutoReset(envs.make(scene, render=render, image_height=height,
+                                   image_width=width, noise=noise))
+    reset = jax.jit(jax.vmap(env.reset))
+
+    def rollout(state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (n, 2), minval=-1.0, maxval=1.0)
+            s = jax.vmap(env.step)(s, a)
+            return s, s.reward
+        s, r = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return s, r.sum()
+
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(reset(keys))
+    t_reset_compile = time.perf_counter() - t0
+    roll = jax.jit(rollout)
+    t0 = time.perf_counter()
+    compiled = roll.lower(state, jax.random.PRNGKey(1)).compile()
+    t_compile = time.perf_counter() - t0
+    t_run, (state, _) = _timed(compiled, state, jax.random.PRNGKey(1), repeats=repeats)
+    row = dict(scene=scene, num_envs=n, render=render, height=height, width=width,
+               steps=steps, seconds=t_run, steps_per_s=n * steps / t_run,
+               compile_rollout_s=t_compile, compile_reset_s=t_reset_compile,
+               device=str(jax.devices()[0].device_kind), backend=jax.default_backend())
+    if render:
+        cam = env.env.camera
+        off = env.env.camera_offset
+
+        def frames(data, turn):
+            def one(d):
+                x, y, yaw = d.qpos[0], d.qpos[1], d.qpos[2] + turn  # new view every iteration
+                c, s = jnp.cos(yaw), jnp.sin(yaw)
+                pos = jnp.array([x + c * off[0], y + s * off[0], off[2]])
+                return cam.render(d.geom_xpos, d.geom_xmat, pos, yaw)
+            return jax.vmap(one)(data).sum()
+
+        def render_steps(data):
+            return jax.lax.fori_loop(0, steps, lambda i, acc: acc + frames(data, 0.01 * i), 0.0)
+
+        t_render, _ = _timed(jax.jit(render_steps), state.data, repeats=repeats)
+        row["render_share"] = t_render / t_run
+    return row
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scene", default="office")
+    p.add_argument("--num-envs", default="1,16")
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--height", type=int, default=128)
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--noise", default="high")
+    p.add_argument("--no-render-only", action="store_true", help="skip the rendering runs")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    rows = []
+    for n in [int(x) for x in args.num_envs.split(",")]:
+        for render in ([False] if args.no_render_only else [True, False]):
+            row = bench(args.scene, n, args.steps, render, args.height, args.width,
+                        args.repeats, args.noise)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    print(f"\n| scene | envs | camera | env steps/s | compile rollout (s) | render share |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        cam = f"{r['height']}x{r['width']}" if r["render"] else "off"
+        share = f"{r['render_share']:.0%}" if "render_share" in r else "-"
+        print(f"| {r['scene']} | {r['num_envs']} | {cam} | {r['steps_per_s']:,.0f} | "
+              f"{r['compile_rollout_s']:.1f} | {share} |")
+    print(f"device: {rows[0]['device']} ({rows[0]['backend']})")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
