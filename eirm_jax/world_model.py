@@ -3,7 +3,8 @@
 N diagonal-Gaussian MLPs whose parameters are stacked on a leading ensemble axis and applied with
 `jax.vmap` (never a Python loop over members). Each member maps the noisy low-dimensional state,
 the visual latent z (a constant input: no gradient reaches the encoder) and the action to the
-mean and bounded log-variance of the next-state delta and a safety-cost logit (eq. 16).
+mean and bounded log-variance of the next-state delta, a safety-cost logit (eq. 16) and a
+failure-termination (collision) logit, MBPO's learned termination function.
 
 - Inputs and deltas are normalised by running statistics of the real buffer (`Normalizer`).
 - The log-variance is soft-clamped between learned bounds (PETS, Chua et al. 2018), with the
@@ -133,14 +134,14 @@ class _Member(nn.Module):
             x = nn.silu(nn.Dense(width)(x))
         mean = nn.Dense(self.out_size)(x)
         raw = nn.Dense(self.out_size)(x)
-        cost_logit = nn.Dense(1)(x)[..., 0]
+        logits = nn.Dense(2)(x)  # safety cost c_t and failure termination (collision)
         hi = self.param("max_log_var", nn.initializers.constant(self.max_log_var),
                         (self.out_size,))
         lo = self.param("min_log_var", nn.initializers.constant(self.min_log_var),
                         (self.out_size,))
         log_var = hi - jax.nn.softplus(hi - raw)
         log_var = lo + jax.nn.softplus(log_var - lo)
-        return mean, log_var, cost_logit
+        return mean, log_var, logits
 
 
 @struct.dataclass
@@ -156,7 +157,8 @@ class Prediction:
 
     mean: jax.Array  # (N, ..., S) mean of the next-state delta
     variance: jax.Array  # (N, ..., S)
-    cost_probability: jax.Array  # (N, ...)
+    cost_probability: jax.Array  # (N, ...) safety cost c_t (eq. 16)
+    termination_probability: jax.Array  # (N, ...) the step ends in a collision
 
 
 @struct.dataclass
@@ -168,6 +170,7 @@ class WorldModelBatch:
     action: jax.Array  # (N, B, A)
     delta: jax.Array  # (N, B, S) target minus s~_t
     cost: jax.Array  # (N, B) observed cost c_t in {0, 1}
+    termination: jax.Array  # (N, B) 1 when the step ended in a collision
     mask: jax.Array  # (N, B) 1 for valid samples
 
 
@@ -236,11 +239,12 @@ class EnsembleWorldModel:
                              jnp.broadcast_to(action, lead + action.shape[-1:])], -1)
         return params.input_norm.normalize(x)
 
-    def _denormalize(self, params, mean_n, log_var, cost_logit) -> Prediction:
+    def _denormalize(self, params, mean_n, log_var, logits) -> Prediction:
         out = params.output_norm
+        p = jax.nn.sigmoid(logits)
         return Prediction(mean=out.mean + mean_n * out.std,
                           variance=jnp.exp(log_var) * out.std ** 2,
-                          cost_probability=jax.nn.sigmoid(cost_logit))
+                          cost_probability=p[..., 0], termination_probability=p[..., 1])
 
     def predict(self, params: WorldModelParams, state, latent, action) -> Prediction:
         """All members on the same inputs (..., S), (..., L), (..., A) -> (N, ..., S)."""
@@ -250,7 +254,8 @@ class EnsembleWorldModel:
 
     # ------------------------------------------------------------------ learning (eq. 17)
     def loss(self, networks, params: WorldModelParams, batch: WorldModelBatch):
-        """Sum over members of the masked Gaussian NLL + cost cross-entropy + bound penalty."""
+        """Sum over members of the masked Gaussian NLL (eq. 17) + the cross-entropies of the cost
+        and termination heads + the log-variance bound penalty."""
         c = self.config
         x = jax.vmap(self._inputs, in_axes=(None, 0, 0, 0))(params, batch.state, batch.latent,
                                                             batch.action)  # (N, B, in)
@@ -259,7 +264,8 @@ class EnsembleWorldModel:
         w = batch.mask / jnp.maximum(jnp.sum(batch.mask, axis=1, keepdims=True), 1.0)  # (N, B)
         nll = 0.5 * jnp.mean((y - mean_n) ** 2 * jnp.exp(-log_var) + log_var, axis=-1)
         nll = jnp.sum(w * nll, axis=1)  # (N,)
-        bce = jnp.sum(w * optax.sigmoid_binary_cross_entropy(logit, batch.cost), axis=1)
+        labels = jnp.stack([batch.cost, batch.termination], -1)
+        bce = jnp.sum(w * optax.sigmoid_binary_cross_entropy(logit, labels).sum(-1), axis=1)
         p = networks["params"]
         bounds = c.log_var_bound_weight * (jnp.sum(p["max_log_var"], -1)
                                            - jnp.sum(p["min_log_var"], -1))
@@ -297,18 +303,21 @@ class EnsembleWorldModel:
         """One synthetic step: a random member per sample draws s^_{t+1} and c_t (eq. 18).
 
         state (B, S), latent (B, L), action (B, A). Returns a dict with `next_state` (B, S),
-        `cost_probability` (B,), `cost` (B,) sampled in {0, 1}, and `member` (B,).
+        `mean_delta` (B, S) (the chosen member's mean), `cost_probability` (B,), `cost` (B,)
+        sampled in {0, 1}, `termination` (B,) sampled in {0, 1}, and `member` (B,).
         """
-        k_member, k_eps, k_cost = jax.random.split(rng, 3)
+        k_member, k_eps, k_cost, k_term = jax.random.split(rng, 4)
         pred = self.predict(params, state, latent, action)  # (N, B, ...)
         b = state.shape[0]
         member = jax.random.randint(k_member, (b,), 0, self.config.ensemble_size)
         pick = lambda x: jnp.take_along_axis(x, member[None, :, *([None] * (x.ndim - 2))], 0)[0]
         mean, var, p = pick(pred.mean), pick(pred.variance), pick(pred.cost_probability)
+        p_term = pick(pred.termination_probability)
         delta = mean + jnp.sqrt(var) * jax.random.normal(k_eps, mean.shape)
         cost = jax.random.bernoulli(k_cost, p).astype(jnp.float32)
-        return {"next_state": state + delta, "cost_probability": p, "cost": cost,
-                "member": member}
+        term = jax.random.bernoulli(k_term, p_term).astype(jnp.float32)
+        return {"next_state": state + delta, "mean_delta": mean, "cost_probability": p,
+                "cost": cost, "termination": term, "member": member}
 
     def rollout(self, params: WorldModelParams, rng: jax.Array, state, latent,
                 policy: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], horizon: int):
@@ -316,7 +325,8 @@ class EnsembleWorldModel:
 
         The visual latent is held at its start value over the short horizon (the model predicts
         the low-dimensional state only). Returns a dict of (horizon, B, ...) arrays: `state`,
-        `action`, `next_state`, `cost_probability`, `cost`, `member`.
+        `action`, `next_state`, `mean_delta`, `cost_probability`, `cost`, `termination`,
+        `member`.
         """
 
         def body(s, k):

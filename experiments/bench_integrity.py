@@ -59,7 +59,7 @@ def main(argv=None):
         latent=jnp.asarray(rng.normal(size=(n, b, L)), jnp.float32),
         action=jnp.asarray(rng.uniform(-1, 1, (n, b, A)), jnp.float32),
         delta=jnp.asarray(rng.normal(size=(n, b, S)), jnp.float32),
-        cost=jnp.zeros((n, b)), mask=jnp.ones((n, b)))
+        cost=jnp.zeros((n, b)), termination=jnp.zeros((n, b)), mask=jnp.ones((n, b)))
     step = jax.jit(model.train_step)
     out = step(ts, batch)
     jax.block_until_ready(out)

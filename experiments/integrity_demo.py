@@ -72,7 +72,8 @@ def main(argv=None):
             idx = model.bootstrap_indices(k, len(state))
             s, lat, a, d = (x[idx] for x in data)
             batch = WorldModelBatch(state=s, latent=lat, action=a, delta=d,
-                                    cost=jnp.zeros(idx.shape), mask=jnp.ones(idx.shape))
+                                    cost=jnp.zeros(idx.shape), termination=jnp.zeros(idx.shape),
+                                    mask=jnp.ones(idx.shape))
             return model.train_step(ts, batch)
         return jax.lax.scan(body, ts, jax.random.split(key, args.steps))
 

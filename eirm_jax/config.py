@@ -1,0 +1,262 @@
+"""The training configuration: one frozen, typed dataclass whose field docstrings are the CLI help.
+
+Defaults are the paper's (Tables II-III) at the paper's scale on a GPU. Fields left `None` are
+resolved by `resolve(config)` from the scene and the backend: without a GPU the run shrinks to
+a CPU preset (small images, few environments, few steps) that does something useful in minutes,
+and says so. `validate` refuses bad values with one line naming the field, before anything
+compiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Optional
+
+from eirm_jax import noise as noise_lib
+from eirm_jax.integrity import RISK_FORMS
+
+ALGOS = ("sac", "sac_lag", "mbpo", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
+MODEL_BASED = ("mbpo", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
+CONSTRAINED = ("sac_lag", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
+EIRM_FAMILY = ("eirm", "eirm_wo_nu", "eirm_wo_eu")
+
+# What a run shrinks to without a GPU (only fields the user left unset).
+CPU_PRESET = dict(image_height=32, image_width=40, num_envs=4, total_steps=4000,
+                  iterations_per_chunk=25)
+GPU_PRESET = dict(image_height=128, image_width=160, num_envs=16, total_steps=100_000,
+                  iterations_per_chunk=100)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """EIRM-RL and its baselines, one trainer with switches (paper Sec. II-D, III-B)."""
+
+    scene: str = "office"
+    """Registered scene to train in (envs.registered())."""
+    algo: str = "eirm"
+    """sac | sac_lag | mbpo | smbpo | eirm | eirm_wo_nu | eirm_wo_eu."""
+    noise: str = "high"
+    """Training odometry-noise preset (Table I): normal or high (or level0-2)."""
+    seed: int = 0
+    """Random seed (ignored when --seeds is given)."""
+    seeds: Optional[str] = None
+    """Comma-separated seeds trained together as one vmapped program, e.g. "0,1,2"."""
+    total_steps: Optional[int] = None
+    """Environment steps (all environments together); default 100k on a GPU, 4k on CPU."""
+    num_envs: Optional[int] = None
+    """Parallel environments; default 16 on a GPU, 4 on CPU."""
+    image_height: Optional[int] = None
+    """Camera height H; default 128 on a GPU (paper), 32 on CPU."""
+    image_width: Optional[int] = None
+    """Camera width W; default 160 on a GPU (paper), 40 on CPU."""
+    eval_every: int = 0
+    """Run a deterministic evaluation every this many env steps (0: only at the end)."""
+    eval_episodes: int = 16
+    """Episodes per evaluation (run in parallel); 0 disables evaluation."""
+    checkpoint_every: int = 10
+    """Write a checkpoint every this many chunks (and always at the end)."""
+    out: Optional[str] = None
+    """Output directory; default runs/<scene>-<algo>-s<seed>."""
+    resume: bool = False
+    """Continue from the latest checkpoint in --out."""
+    devices: Optional[int] = None
+    """Devices to shard environments and batches over (default: all of jax.devices())."""
+
+    # ---------------------------------------------------------------- loop sizes
+    iterations_per_chunk: Optional[int] = None
+    """Iterations (one vectorised env step plus its updates each) per jitted, scanned chunk."""
+    updates_per_iteration: Optional[int] = None
+    """Actor-critic gradient updates per iteration; default num_envs (one per env step)."""
+    model_updates_per_iteration: int = 1
+    """World-model gradient steps per iteration (model-based algorithms)."""
+    warmup_steps: int = 1000
+    """Env steps with uniformly random actions before the policy acts (and learning starts)."""
+
+    # ---------------------------------------------------------------- Table III
+    actor_lr: float = 1e-3
+    """Actor learning rate l_a."""
+    critic_lr: float = 1e-3
+    """Critic (and encoder) learning rate l_c."""
+    model_lr: float = 1e-3
+    """World-model learning rate l_w."""
+    alpha_lr: float = 1e-3
+    """Temperature learning rate."""
+    dual_lr: float = 1e-4
+    """Dual learning rate l_d for the Lagrange multiplier (eq. 29)."""
+    gamma: float = 0.999
+    """Discount factor."""
+    cost_gamma: float = 0.99
+    """Discount of the cost critic (the per-step risk constraint, SPEC section 7)."""
+    tau: float = 0.005
+    """Soft target-update coefficient."""
+    batch_size: int = 32
+    """Actor-critic batch size."""
+    model_batch_size: int = 64
+    """World-model batch size per member."""
+    buffer_size: int = 20_000
+    """Real replay buffer capacity (transitions)."""
+    virtual_buffer_size: int = 20_000
+    """Virtual replay buffer capacity (transitions)."""
+    real_ratio: float = 0.5
+    """Share of real transitions in each actor-critic batch (model-based algorithms)."""
+    rollout_batch: int = 64
+    """Real states each iteration branches synthetic rollouts from (eq. 18)."""
+    rollout_horizon: int = 1
+    """Model rollout length k."""
+    beta_init: float = 1.0
+    """Initial Lagrange multiplier beta_0."""
+    init_alpha: float = 0.1
+    """Initial SAC temperature."""
+    ensemble_size: int = 5
+    """World-model members N."""
+    model_hidden: tuple[int, ...] = (200, 200, 200)
+    """World-model member widths."""
+    model_target: str = "noisy"
+    """World-model target: "noisy" next state (default) or "true" next state (eq. 17 as printed)."""
+    latent_size: int = 256
+    """Visual latent z size (the encoder's output)."""
+    hidden_sizes: tuple[int, ...] = (512, 256)
+    """Actor and critic FC layers (Table II)."""
+    channels: tuple[int, ...] = (32, 64, 128)
+    """Encoder conv filters, 5x5 stride 2 padding 2 (Table II)."""
+
+    # ---------------------------------------------------------------- EIRM (eq. 19-29)
+    lam: float = 0.2
+    """lambda of eq. 25."""
+    epsilon: float = 0.4
+    """Safety threshold epsilon_EIRM on the per-step expected risk."""
+    eta: float = 0.05
+    """Confidence level: k_conf = Phi^-1(1 - eta / 2)."""
+    alert_limit: Optional[float] = None
+    """AL in metres; default the scene's (0.5 static, 0.3 dynamic)."""
+    risk_form: str = "probability"
+    """EIRM form: probability (default), ratio (sign-corrected eq. 25) or paper (verbatim)."""
+    shield: Optional[bool] = None
+    """Runtime shield: execute the best-valued of K sampled actions with EIRM <= epsilon.
+    Default on for eirm variants."""
+    shield_candidates: int = 8
+    """K, candidate actions the shield considers."""
+
+    def __post_init__(self):
+        validate(self)
+
+    @property
+    def seed_list(self) -> tuple[int, ...]:
+        if self.seeds is None:
+            return (self.seed,)
+        return tuple(int(s) for s in self.seeds.split(","))
+
+    @property
+    def model_based(self) -> bool:
+        return self.algo in MODEL_BASED
+
+    @property
+    def constrained(self) -> bool:
+        return self.algo in CONSTRAINED
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "TrainConfig":
+        raw = json.loads(text)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(raw) - known)
+        if unknown:
+            raise ValueError(f"config.json has unknown fields {unknown}")
+        for f in dataclasses.fields(cls):
+            if isinstance(raw.get(f.name), list):
+                raw[f.name] = tuple(raw[f.name])
+        return cls(**raw)
+
+
+def _fail(field: str, value, allowed: str):
+    raise ValueError(f"--{field.replace('_', '-')}={value!r} is invalid; allowed: {allowed}")
+
+
+def validate(c: TrainConfig) -> None:
+    """One-line errors for bad values, before anything compiles."""
+    import envs  # the registry (loads MuJoCo); validation needs the scene names
+
+    if c.scene not in envs.registered():
+        _fail("scene", c.scene, ", ".join(envs.registered()))
+    if c.algo not in ALGOS:
+        _fail("algo", c.algo, ", ".join(ALGOS))
+    if c.noise not in noise_lib.PRESET_NAMES:
+        _fail("noise", c.noise, ", ".join(noise_lib.PRESET_NAMES))
+    if c.risk_form not in RISK_FORMS:
+        _fail("risk_form", c.risk_form, ", ".join(RISK_FORMS))
+    if c.model_target not in ("noisy", "true"):
+        _fail("model_target", c.model_target, "noisy, true")
+    if c.seeds is not None:
+        try:
+            seeds = [int(s) for s in c.seeds.split(",")]
+        except ValueError:
+            _fail("seeds", c.seeds, "comma-separated integers, e.g. 0,1,2")
+        if len(set(seeds)) != len(seeds) or not seeds:
+            _fail("seeds", c.seeds, "distinct comma-separated integers")
+    positive = ("total_steps", "num_envs", "image_height", "image_width",
+                "checkpoint_every", "iterations_per_chunk", "updates_per_iteration",
+                "batch_size", "model_batch_size", "buffer_size", "virtual_buffer_size",
+                "rollout_batch", "rollout_horizon", "ensemble_size", "latent_size",
+                "shield_candidates", "devices")
+    for f in positive:
+        v = getattr(c, f)
+        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v <= 0):
+            _fail(f, v, "a positive integer")
+    for f in ("eval_every", "eval_episodes", "warmup_steps", "model_updates_per_iteration", "seed"):
+        v = getattr(c, f)
+        if not isinstance(v, int) or v < 0:
+            _fail(f, v, "an integer >= 0")
+    for f in ("actor_lr", "critic_lr", "model_lr", "alpha_lr", "dual_lr", "init_alpha"):
+        if not getattr(c, f) > 0:
+            _fail(f, getattr(c, f), "> 0")
+    for f in ("gamma", "cost_gamma"):
+        if not 0 < getattr(c, f) < 1:
+            _fail(f, getattr(c, f), "0 < value < 1")
+    if not 0 < c.tau <= 1:
+        _fail("tau", c.tau, "0 < tau <= 1")
+    for f in ("lam", "real_ratio"):
+        if not 0 <= getattr(c, f) <= 1:
+            _fail(f, getattr(c, f), "0 <= value <= 1")
+    if not 0 < c.eta < 1:
+        _fail("eta", c.eta, "0 < eta < 1")
+    if c.alert_limit is not None and not c.alert_limit > 0:
+        _fail("alert_limit", c.alert_limit, "> 0")
+    if not 0 <= c.epsilon <= 1:
+        _fail("epsilon", c.epsilon, "0 <= epsilon <= 1")
+    if c.beta_init < 0:
+        _fail("beta_init", c.beta_init, ">= 0")
+    if c.ensemble_size < 2:
+        _fail("ensemble_size", c.ensemble_size, ">= 2")
+    if c.shield and c.algo not in EIRM_FAMILY + ("smbpo",):
+        _fail("shield", c.shield, "only with a model-based constrained algo "
+              "(eirm, eirm_wo_nu, eirm_wo_eu, smbpo)")
+    for f in ("model_hidden", "hidden_sizes", "channels"):
+        v = getattr(c, f)
+        if not v or any((not isinstance(x, int)) or x <= 0 for x in v):
+            _fail(f, v, "a non-empty tuple of positive integers")
+
+
+def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:
+    """Fills the `None` fields from the scene and the backend; returns notes to print."""
+    import envs
+
+    notes = []
+    preset = GPU_PRESET if backend != "cpu" else CPU_PRESET
+    fills = {k: v for k, v in preset.items() if getattr(c, k) is None}
+    if backend == "cpu" and fills:
+        notes.append("no GPU found: using the CPU preset "
+                     + ", ".join(f"{k}={v}" for k, v in fills.items())
+                     + " (set these flags to override; the paper's scale needs a GPU)")
+    if c.updates_per_iteration is None:
+        fills["updates_per_iteration"] = fills.get("num_envs", c.num_envs)
+    if c.alert_limit is None:
+        fills["alert_limit"] = envs.scene_spec(c.scene).alert_limit
+    if c.shield is None:
+        fills["shield"] = c.algo in EIRM_FAMILY
+    if c.out is None:
+        seeds = c.seeds.replace(",", "-") if c.seeds else str(c.seed)
+        fills["out"] = f"runs/{c.scene}-{c.algo}-s{seeds}"
+    return dataclasses.replace(c, **fills), notes

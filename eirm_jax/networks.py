@@ -1,0 +1,153 @@
+"""Approximators of the agent (Table II): conv encoder, squashed-Gaussian actor, twin reward
+critics and a cost critic.
+
+Encoder: three 5x5 convolutions, stride 2, padding 2, with [32, 64, 128] filters and leaky ReLU
+on the three stacked RGB frames (as 9 channels), flattened ([20, 16, 128] at 128 x 160), then a
+linear projection with layer norm and tanh to the visual latent z (eq. 4). The heads take z
+joined with the goal features (Table II's "flattened features" include them) and run the FC
+layers [512, 256] with leaky ReLU.
+
+How the encoder learns: from the critic losses only (reward and cost critics), never from the
+actor, whose input is stop_gradient(z); the target critics use an EMA copy of the encoder. This
+is the SAC-AE / DrQ arrangement (Yarats et al. 2021): letting the actor's gradient into a shared
+encoder destabilises pixel-based SAC, and the critic's TD signal is the one that shapes useful
+features. The world model also reads stop_gradient(z).
+
+Actor output: tanh-squashed Gaussian on both action dimensions (distrax). The env maps the first
+to v = (a + 1) / 2 * 1.2, i.e. a sigmoid of twice the pre-activation, so this is Table II's
+"Sigmoid + Tanh" output with an exact log-density.
+"""
+
+from __future__ import annotations
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class Encoder(nn.Module):
+    channels: tuple[int, ...]
+    latent_size: int
+
+    @nn.compact
+    def __call__(self, image: jax.Array) -> jax.Array:
+        """image: uint8 (..., 3, H, W, 3), three frames oldest first -> z (..., latent)."""
+        lead = image.shape[:-4]
+        f, h, w, c = image.shape[-4:]
+        x = image.reshape((-1, f, h, w, c)).astype(jnp.float32) / 255.0
+        x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, f * c))  # frames as channels
+        for ch in self.channels:
+            x = nn.leaky_relu(nn.Conv(ch, (5, 5), strides=(2, 2), padding=2)(x))
+        x = x.reshape((x.shape[0], -1))
+        z = nn.tanh(nn.LayerNorm()(nn.Dense(self.latent_size)(x)))
+        return z.reshape(lead + (self.latent_size,))
+
+
+class MLP(nn.Module):
+    hidden_sizes: tuple[int, ...]
+    out_size: int
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden_sizes:
+            x = nn.leaky_relu(nn.Dense(width)(x))
+        return nn.Dense(self.out_size)(x)
+
+
+class Actor(nn.Module):
+    hidden_sizes: tuple[int, ...]
+    action_size: int
+
+    @nn.compact
+    def __call__(self, features):
+        out = MLP(self.hidden_sizes, 2 * self.action_size)(features)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(log_std) + 1)
+        return mean, log_std
+
+
+class TwinCritic(nn.Module):
+    """Two independent Q heads (clipped double Q); outputs (2, ...)."""
+
+    hidden_sizes: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, features, action):
+        x = jnp.concatenate([features, action], -1)
+        twin = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True},
+                       in_axes=None, out_axes=0, axis_size=2)
+        return twin(self.hidden_sizes, 1)(x)[..., 0]
+
+
+class CostCritic(nn.Module):
+    hidden_sizes: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, features, action):
+        return MLP(self.hidden_sizes, 1)(jnp.concatenate([features, action], -1))[..., 0]
+
+
+def squashed_gaussian(mean, log_std) -> distrax.Distribution:
+    base = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
+    return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
+
+
+@struct.dataclass
+class AgentParams:
+    encoder: dict
+    actor: dict
+    critic: dict
+    cost_critic: dict
+    target_encoder: dict
+    target_critic: dict
+    target_cost_critic: dict
+    log_alpha: jax.Array
+
+
+class Networks(struct.PyTreeNode):
+    """The modules (static) and how features are assembled from an observation."""
+
+    encoder: Encoder = struct.field(pytree_node=False)
+    actor: Actor = struct.field(pytree_node=False)
+    critic: TwinCritic = struct.field(pytree_node=False)
+    cost_critic: CostCritic = struct.field(pytree_node=False)
+    state_indices: tuple[int, ...] = struct.field(pytree_node=False)
+
+    def features(self, z, state):
+        """Head input: the visual latent joined with the selected goal features."""
+        return jnp.concatenate([z, state[..., self.state_indices]], -1)
+
+    def init(self, rng, image, state, init_alpha: float) -> AgentParams:
+        k_enc, k_act, k_cri, k_cost = jax.random.split(rng, 4)
+        enc = self.encoder.init(k_enc, image)
+        z = self.encoder.apply(enc, image)
+        feats = self.features(z, state)
+        action = jnp.zeros(feats.shape[:-1] + (self.actor.action_size,))
+        actor = self.actor.init(k_act, feats)
+        critic = self.critic.init(k_cri, feats, action)
+        cost_critic = self.cost_critic.init(k_cost, feats, action)
+        return AgentParams(encoder=enc, actor=actor, critic=critic, cost_critic=cost_critic,
+                           target_encoder=enc, target_critic=critic,
+                           target_cost_critic=cost_critic,
+                           log_alpha=jnp.log(jnp.asarray(init_alpha, jnp.float32)))
+
+    def policy(self, actor_params, feats) -> distrax.Distribution:
+        mean, log_std = self.actor.apply(actor_params, feats)
+        return squashed_gaussian(mean, log_std)
+
+    def mean_action(self, actor_params, feats):
+        mean, _ = self.actor.apply(actor_params, feats)
+        return jnp.tanh(mean)
+
+
+def make_networks(channels, latent_size, hidden_sizes, action_size=2,
+                  state_indices=(0, 1)) -> Networks:
+    return Networks(encoder=Encoder(tuple(channels), latent_size),
+                    actor=Actor(tuple(hidden_sizes), action_size),
+                    critic=TwinCritic(tuple(hidden_sizes)),
+                    cost_critic=CostCritic(tuple(hidden_sizes)),
+                    state_indices=tuple(state_indices))

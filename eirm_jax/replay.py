@@ -1,0 +1,186 @@
+"""Replay buffers that live on the device as pytrees of fixed-size arrays; sampling runs in jit.
+
+Real buffer. A time-major ring of rows, one row per vectorised env step, one column per env.
+Row k holds what was known when the agent acted at observation o_k: the *newest* frame of o_k
+(each frame is stored once, not three times), the noisy and true low-dimensional state, how many
+steps o_k is into its episode, the action a_k, and the outcome of that action: reward, cost,
+collision and whether o_{k+1} is terminal. The stacked images of o_k and o_{k+1} are rebuilt at
+sampling time from rows k-2 .. k+1, repeating the first frame of an episode as the env does.
+A row becomes sampleable once row k+1 exists; a transition across an episode boundary (the
+auto-reset call, see envs.wrappers) is stored with valid = 0 and weighs nothing.
+
+Virtual buffer. Synthetic transitions (eq. 18) keep their own low-dimensional states and point at
+the real row they branched from for their images; one whose source row has since been
+overwritten is masked out.
+
+All sampled batches carry a 0/1 `mask`; losses are mask-weighted means.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class Transitions:
+    """A batch of transitions (leading axis B)."""
+
+    image: jax.Array  # uint8 (B, 3, H, W, 3)
+    state: jax.Array  # (B, S) noisy
+    true_state: jax.Array  # (B, S)
+    action: jax.Array  # (B, A)
+    reward: jax.Array  # (B,)
+    cost: jax.Array  # (B,) env cost c (real) or predicted cost probability (virtual)
+    collision: jax.Array  # (B,)
+    next_image: jax.Array  # uint8 (B, 3, H, W, 3)
+    next_state: jax.Array  # (B, S)
+    next_true_state: jax.Array  # (B, S)
+    terminal: jax.Array  # (B,) 1: no bootstrap (success or collision)
+    mask: jax.Array  # (B,) 1: a real, usable sample
+    virtual: jax.Array  # (B,) 1 for synthetic transitions
+
+
+@struct.dataclass
+class RealBuffer:
+    frames: jax.Array  # uint8 (T, E, H, W, 3)
+    state: jax.Array  # (T, E, S)
+    true_state: jax.Array  # (T, E, S)
+    episode_step: jax.Array  # int32 (T, E)
+    action: jax.Array  # (T, E, A)
+    reward: jax.Array  # (T, E)
+    cost: jax.Array  # (T, E)
+    collision: jax.Array  # (T, E)
+    terminal: jax.Array  # (T, E)
+    valid: jax.Array  # (T, E)
+    time: jax.Array  # int32 (T,) iteration that wrote the row
+    cursor: jax.Array  # int32 (), next row to write
+    count: jax.Array  # int32 (), rows written so far
+
+    @classmethod
+    def create(cls, rows: int, envs: int, height: int, width: int, state_size: int,
+               action_size: int) -> "RealBuffer":
+        if rows < 4:
+            raise ValueError(f"buffer of {rows} rows is too small: need buffer_size >= 4 x "
+                             "num_envs")
+        z = lambda *s: jnp.zeros((rows, envs) + s, jnp.float32)  # noqa: E731
+        return cls(frames=jnp.zeros((rows, envs, height, width, 3), jnp.uint8),
+                   state=z(state_size), true_state=z(state_size),
+                   episode_step=jnp.zeros((rows, envs), jnp.int32), action=z(action_size),
+                   reward=z(), cost=z(), collision=z(), terminal=z(), valid=z(),
+                   time=jnp.full((rows,), -(2 ** 30), jnp.int32), cursor=jnp.int32(0),
+                   count=jnp.int32(0))
+
+    @property
+    def rows(self) -> int:
+        return self.frames.shape[0]
+
+    def add(self, time, frame, state, true_state, episode_step, action, reward, cost, collision,
+            terminal, valid) -> "RealBuffer":
+        """Writes one row (every leaf has a leading env axis)."""
+        c = self.cursor
+        up = lambda buf, x: buf.at[c].set(x.astype(buf.dtype))  # noqa: E731
+        return self.replace(
+            frames=up(self.frames, frame), state=up(self.state, state),
+            true_state=up(self.true_state, true_state),
+            episode_step=up(self.episode_step, episode_step), action=up(self.action, action),
+            reward=up(self.reward, reward), cost=up(self.cost, cost),
+            collision=up(self.collision, collision), terminal=up(self.terminal, terminal),
+            valid=up(self.valid, valid), time=self.time.at[c].set(time),
+            cursor=(c + 1) % self.rows, count=self.count + 1)
+
+    def max_age(self) -> jax.Array:
+        """Oldest sampleable row age: rows k-2 .. k+1 must all still be in the ring."""
+        return jnp.minimum(self.count - 1, self.rows - 3)
+
+    def _stack(self, row, env, episode_step):
+        """Frames of the observation at `row`: rows row-2, row-1, row clamped to the episode."""
+        t = self.rows
+        idx = jnp.stack([row - jnp.minimum(2, episode_step), row - jnp.minimum(1, episode_step),
+                         row], -1) % t  # (B, 3)
+        return self.frames[idx, env[:, None]]  # (B, 3, H, W, 3)
+
+    def gather(self, row, env, mask) -> Transitions:
+        t = self.rows
+        nxt = (row + 1) % t
+        ep = self.episode_step[row, env]
+        return Transitions(
+            image=self._stack(row, env, ep), state=self.state[row, env],
+            true_state=self.true_state[row, env], action=self.action[row, env],
+            reward=self.reward[row, env], cost=self.cost[row, env],
+            collision=self.collision[row, env], next_image=self._stack(nxt, env, ep + 1),
+            next_state=self.state[nxt, env], next_true_state=self.true_state[nxt, env],
+            terminal=self.terminal[row, env], mask=mask * self.valid[row, env],
+            virtual=jnp.zeros_like(mask))
+
+    def sample_index(self, rng, size: int):
+        """(row, env, mask) of `size` transitions drawn uniformly from the sampleable ones."""
+        k_age, k_env = jax.random.split(rng)
+        top = self.max_age()
+        age = jax.random.randint(k_age, (size,), 1, jnp.maximum(top, 1) + 1)
+        row = (self.cursor - 1 - age) % self.rows
+        env = jax.random.randint(k_env, (size,), 0, self.frames.shape[1])
+        mask = jnp.where(top >= 1, 1.0, 0.0) * jnp.ones(size)
+        return row, env, mask
+
+    def sample(self, rng, size: int) -> Transitions:
+        return self.gather(*self.sample_index(rng, size))
+
+
+@struct.dataclass
+class VirtualBuffer:
+    row: jax.Array  # int32 (V,) source real row (for the images)
+    env: jax.Array  # int32 (V,)
+    time: jax.Array  # int32 (V,) iteration that wrote the source row
+    state: jax.Array  # (V, S)
+    true_state: jax.Array  # (V, S) (model_target="true": the predicted true state)
+    action: jax.Array  # (V, A)
+    reward: jax.Array  # (V,)
+    cost: jax.Array  # (V,) predicted cost probability
+    collision: jax.Array  # (V,)
+    next_state: jax.Array  # (V, S)
+    next_true_state: jax.Array  # (V, S)
+    terminal: jax.Array  # (V,)
+    cursor: jax.Array
+    count: jax.Array
+
+    @classmethod
+    def create(cls, size: int, state_size: int, action_size: int) -> "VirtualBuffer":
+        z = lambda *s: jnp.zeros((size,) + s, jnp.float32)  # noqa: E731
+        i = jnp.zeros((size,), jnp.int32)
+        return cls(row=i, env=i, time=i, state=z(state_size), true_state=z(state_size),
+                   action=z(action_size), reward=z(), cost=z(), collision=z(),
+                   next_state=z(state_size), next_true_state=z(state_size), terminal=z(),
+                   cursor=jnp.int32(0), count=jnp.int32(0))
+
+    @property
+    def size(self) -> int:
+        return self.row.shape[0]
+
+    def add(self, **batch) -> "VirtualBuffer":
+        """Writes a batch (leading axis n <= size) at the cursor, wrapping around."""
+        n = batch["row"].shape[0]
+        idx = (self.cursor + jnp.arange(n)) % self.size
+        new = {k: getattr(self, k).at[idx].set(v.astype(getattr(self, k).dtype))
+               for k, v in batch.items()}
+        return self.replace(**new, cursor=(self.cursor + n) % self.size, count=self.count + n)
+
+    def sample(self, rng, size: int, real: RealBuffer, now) -> Transitions:
+        filled = jnp.minimum(self.count, self.size)
+        i = jax.random.randint(rng, (size,), 0, jnp.maximum(filled, 1))
+        row, env = self.row[i], self.env[i]
+        # the source row still holds the frames this transition was made from
+        fresh = (now - self.time[i] <= real.rows - 4) & (real.time[row] == self.time[i])
+        mask = jnp.where(filled > 0, 1.0, 0.0) * fresh.astype(jnp.float32)
+        ep = real.episode_step[row, env]
+        return Transitions(
+            image=real._stack(row, env, ep), state=self.state[i], true_state=self.true_state[i],
+            action=self.action[i], reward=self.reward[i], cost=self.cost[i],
+            collision=self.collision[i], next_image=real._stack((row + 1) % real.rows, env, ep + 1),
+            next_state=self.next_state[i], next_true_state=self.next_true_state[i],
+            terminal=self.terminal[i], mask=mask, virtual=jnp.ones(size))
+
+
+def concat(a: Transitions, b: Transitions) -> Transitions:
+    return jax.tree.map(lambda x, y: jnp.concatenate([x, y], 0), a, b)

@@ -1,0 +1,293 @@
+"""Train EIRM-RL or a baseline: `python -m eirm_jax.train --scene office [--algo eirm] ...`.
+
+The host loop only logs, evaluates and checkpoints; everything else is one jitted chunk of
+scanned iterations (eirm_jax.trainer). Outputs in --out:
+
+  config.json            the resolved config
+  metrics.jsonl          one JSON object per chunk (and seed): step, episode_reward,
+                         success_rate, collision_rate, pl_mean, alert_limit, beta, eirm_mean,
+                         the losses, env_steps_per_s, ...
+  eval.jsonl             deterministic evaluations (every --eval-every steps and at the end)
+  checkpoints/<chunk>/   orbax checkpoints of the whole state, written atomically
+  training_curves.png    reward, SR, CR, and PL against AL, when the run ends
+
+`--resume` continues from the latest checkpoint: parameters, optimiser states, beta, buffers,
+environment states, RNG and counters, so that a resumed run repeats an uninterrupted one.
+A NaN in any loss stops the run naming the step and the loss; the last good checkpoint stays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import sys
+import time
+from typing import Optional
+
+import numpy as np
+
+EXIT_BAD_INPUT = 2
+EXIT_DIVERGED = 3
+# Fields that may differ between a run and its resumption.
+RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes"}
+TIMING_KEYS = ("env_steps_per_s", "wall_s")
+
+
+class TrainingDiverged(RuntimeError):
+    pass
+
+
+def _progress(done: int, total: int, rate: float, row: dict, tty: bool) -> None:
+    width = 24
+    frac = min(done / max(total, 1), 1.0)
+    bar = "#" * int(frac * width) + "." * (width - int(frac * width))
+    sr, cr = row.get("success_rate"), row.get("collision_rate")
+    stats = (f"SR {sr:.2f} CR {cr:.2f}" if sr is not None else "no episode finished yet")
+    line = f"[{bar}] {done:,}/{total:,} steps  {rate:,.0f} steps/s  {stats}"
+    if tty:
+        sys.stderr.write("\r" + line)
+        if done >= total:
+            sys.stderr.write("\n")
+    else:
+        sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
+def _mean(x, where=None) -> Optional[float]:
+    x = np.asarray(x, np.float64)
+    if where is not None:
+        x = x[np.asarray(where) > 0]
+    return float(x.mean()) if x.size else None
+
+
+def chunk_rows(metrics: dict, step: int, seeds, config, wall: float) -> list[dict]:
+    """Per-seed log rows from one chunk's stacked per-iteration metrics."""
+    rows = []
+    n_seeds = len(seeds)
+    for i, seed in enumerate(seeds):
+        m = {k: (np.asarray(v)[i] if n_seeds > 1 else np.asarray(v)) for k, v in metrics.items()}
+        eps = float(m["episodes"].sum())
+        learning = m["learning"]
+        row = {
+            "step": step, "seed": seed, "episodes": int(eps),
+            "episode_reward": float(m["episode_return_sum"].sum() / eps) if eps else None,
+            "success_rate": float(m["successes"].sum() / eps) if eps else None,
+            "collision_rate": float(m["collisions"].sum() / eps) if eps else None,
+            "pl_mean": _mean(m["pl_mean"]) if "pl_mean" in m else None,
+            "alert_limit": config.alert_limit,
+            "alert_rate": _mean(m["alert_rate"]) if "alert_rate" in m else None,
+            "beta": float(m["beta"][-1]),
+            "eirm_mean": _mean(m["eirm_mean"]) if "eirm_mean" in m else None,
+            "env_cost_rate": _mean(m["env_cost"]),
+        }
+        for key in sorted(m):
+            if key.startswith("loss/") or key in ("alpha", "entropy", "q_mean", "risk_batch_mean"):
+                row[key.replace("/", "_")] = _mean(m[key], learning)
+            elif key.startswith("model/") or key.startswith("shield_"):
+                row[key.replace("/", "_")] = _mean(m[key])
+        row["env_steps_per_s"] = (config.iterations_per_chunk * config.num_envs * n_seeds / wall)
+        rows.append(row)
+    return rows
+
+
+def check_finite(metrics: dict, first_step: int, num_envs: int) -> None:
+    for key, value in metrics.items():
+        if not (key.startswith("loss/") or key.startswith("model/")):
+            continue
+        v = np.asarray(value)
+        bad = ~np.isfinite(v)
+        if bad.any():
+            it = int(np.argwhere(bad)[0][-1])
+            raise TrainingDiverged(
+                f"{key} became {v[np.nonzero(bad)][0]} at env step {first_step + (it + 1) * num_envs}"
+                "; stopping (the last good checkpoint is kept)")
+
+
+def plot_curves(rows: list[dict], path: pathlib.Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
+    panels = [("episode_reward", "mean episode reward"), ("success_rate", "success rate"),
+              ("collision_rate", "collision rate"), ("pl_mean", "PL (m)")]
+    seeds = sorted({r["seed"] for r in rows})
+    for ax, (key, label) in zip(axes, panels):
+        for seed in seeds:
+            pts = [(r["step"], r[key]) for r in rows if r["seed"] == seed and r[key] is not None]
+            if not pts:
+                continue
+            x, y = np.array(pts).T
+            w = max(1, len(y) // 20)
+            smooth = np.convolve(y, np.ones(w) / w, mode="valid")
+            ax.plot(x[w - 1:], smooth, label=f"seed {seed}")
+        if key == "pl_mean" and rows:
+            ax.axhline(rows[0]["alert_limit"], color="red", ls="--", label="AL")
+        ax.set_xlabel("env steps")
+        ax.set_title(label, fontsize=10)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run(config, log=print) -> dict:
+    """Trains with a (possibly unresolved) `TrainConfig`; returns a summary dict."""
+    import jax
+
+    from eirm_jax.checkpoint import CheckpointError, Checkpointer, load_config_json, write_text_atomic
+    from eirm_jax.config import TrainConfig, resolve
+    from eirm_jax.evaluate import make_evaluator, summarize
+    from eirm_jax.trainer import Trainer
+
+    backend = jax.default_backend()
+    config, notes = resolve(config, backend)
+    for n in notes:
+        log(n)
+    out = pathlib.Path(config.out)
+    ckpt_dir = out / "checkpoints"
+    cfg_path = out / "config.json"
+    metrics_path = out / "metrics.jsonl"
+    if config.resume:
+        if not cfg_path.is_file():
+            raise CheckpointError(f"--resume: {cfg_path} does not exist; nothing to resume")
+        stored = load_config_json(cfg_path)
+        mine = json.loads(config.to_json())
+        diff = sorted(k for k in set(stored) | set(mine)
+                      if k not in RESUMABLE and stored.get(k) != mine.get(k))
+        if diff:
+            raise CheckpointError(
+                f"--resume: this run's config differs from {cfg_path} in {diff}; pass the same "
+                "flags as the original run")
+    elif ckpt_dir.exists() and any(ckpt_dir.iterdir()):
+        raise CheckpointError(f"{out} already holds checkpoints; pass --resume to continue it or "
+                              "choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(cfg_path, config.to_json())
+
+    seeds = config.seed_list
+    trainer = Trainer(config)
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
+    if len(seeds) > 1:
+        init = jax.jit(jax.vmap(trainer.init))
+        chunk = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0)
+    else:
+        init = jax.jit(trainer.init)
+        chunk = jax.jit(trainer.chunk, donate_argnums=0)
+        keys = keys[0]
+    log(f"{config.algo} on {config.scene}: {config.num_envs} envs x {len(seeds)} seed(s), "
+        f"{config.image_height}x{config.image_width} images, {config.total_steps:,} env steps, "
+        f"backend {backend} ({jax.devices()[0].device_kind})")
+    t0 = time.perf_counter()
+    state = init(keys)
+    checkpointer = Checkpointer(ckpt_dir)
+    steps_per_chunk = config.iterations_per_chunk * config.num_envs
+    total_chunks = math.ceil(config.total_steps / steps_per_chunk)
+    chunk_index = 0
+    rows: list[dict] = []
+    if config.resume:
+        latest = checkpointer.latest_step()
+        if latest is None:
+            raise CheckpointError(f"--resume: no checkpoint in {ckpt_dir}")
+        state, meta = checkpointer.restore(latest, state)
+        chunk_index = int(meta["chunk"])
+        if metrics_path.exists():  # drop rows logged after the checkpoint
+            kept = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
+            rows = [r for r in kept if r["step"] <= chunk_index * steps_per_chunk]
+            write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+        log(f"resumed from {ckpt_dir / str(latest)} at env step {chunk_index * steps_per_chunk:,}")
+    elif metrics_path.exists():
+        metrics_path.unlink()
+
+    evaluator = None
+    eval_path = out / "eval.jsonl"
+
+    def evaluate(step):
+        nonlocal evaluator
+        if config.eval_episodes == 0:
+            return None
+        if evaluator is None:
+            evaluator = make_evaluator(trainer, config.eval_episodes)[0]
+        results = []
+        for i, seed in enumerate(seeds):
+            st = jax.tree.map(lambda x: x[i], state) if len(seeds) > 1 else state
+            mp = st.model.params if st.model is not None else None
+            totals, _ = evaluator(st.params, mp, jax.random.PRNGKey(10_000 + seed + step))
+            res = dict(step=step, seed=seed, noise=config.noise, **summarize(totals))
+            results.append(res)
+            with open(eval_path, "a") as f:
+                f.write(json.dumps(res) + "\n")
+        return results
+
+    tty = sys.stderr.isatty()
+    compile_s = None
+    last_eval = chunk_index * steps_per_chunk
+    while chunk_index < total_chunks:
+        t_chunk = time.perf_counter()
+        state, metrics = chunk(state)
+        metrics = jax.device_get(metrics)
+        wall = time.perf_counter() - t_chunk
+        if compile_s is None:
+            compile_s = wall
+        first_step = chunk_index * steps_per_chunk
+        chunk_index += 1
+        step = chunk_index * steps_per_chunk
+        check_finite(metrics, first_step, config.num_envs)
+        new_rows = chunk_rows(metrics, step, seeds, config, wall)
+        for r in new_rows:
+            r["wall_s"] = wall
+        rows += new_rows
+        with open(metrics_path, "a") as f:
+            f.write("".join(json.dumps(r) + "\n" for r in new_rows))
+        _progress(step, total_chunks * steps_per_chunk, new_rows[0]["env_steps_per_s"],
+                  new_rows[0], tty)
+        if chunk_index % config.checkpoint_every == 0 or chunk_index == total_chunks:
+            checkpointer.save(chunk_index, state, {"chunk": chunk_index, "step": step})
+        if config.eval_every and step - last_eval >= config.eval_every and chunk_index < total_chunks:
+            evaluate(step)
+            last_eval = step
+    final_eval = evaluate(total_chunks * steps_per_chunk)
+    checkpointer.close()
+    if rows:
+        plot_curves(rows, out / "training_curves.png", f"{config.algo} on {config.scene}")
+    summary = {"out": str(out), "chunks": chunk_index, "rows": len(rows),
+               "first_chunk_s": compile_s, "total_s": time.perf_counter() - t0,
+               "final_eval": final_eval}
+    return summary
+
+
+def main(argv=None) -> int:
+    import tyro
+
+    from eirm_jax.checkpoint import CheckpointError
+    from eirm_jax.config import TrainConfig
+
+    try:
+        config = tyro.cli(TrainConfig, args=argv, description=__doc__.split("\n")[0])
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        summary = run(config)
+    except (CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except TrainingDiverged as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_DIVERGED
+    fe = summary["final_eval"]
+    if fe:
+        for r in fe:
+            print(f"final evaluation (seed {r['seed']}, {r['episodes']} episodes, {r['noise']} "
+                  f"noise): SR {r['success_rate']:.2f}  CR {r['collision_rate']:.2f}  "
+                  f"reward {r['episode_reward']:.1f}  AV {r['average_velocity']:.2f} m/s")
+    print(f"done in {summary['total_s']:.0f} s; outputs in {summary['out']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

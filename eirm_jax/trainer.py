@@ -1,0 +1,421 @@
+"""The training program: Algorithm 1 as pure functions, iterations scanned in chunks.
+
+`Trainer(config)` builds the env, networks, world model and optimisers from a resolved
+`TrainConfig`; `init(rng) -> TrainState` and `chunk(state) -> (state, metrics)` are pure and
+jittable (and vmappable over seeds, purejaxrl style). One iteration is:
+
+  1. act in the vectorised env with the noisy observation (random actions during warm-up; the
+     EIRM shield picks among K candidates when on), step every env once;
+  2. write the row to the real buffer;
+  3. world model (model-based algos): merge the new transitions into the normalisers, then
+     gradient steps on per-member bootstrap batches (eq. 17);
+  4. synthetic transitions from a random member, k-step rollouts under the policy (eq. 18) into
+     the virtual buffer;
+  5. `updates_per_iteration` actor-critic updates on real/virtual mixes: twin reward critics,
+     the cost critic on the algorithm's risk signal, the actor on the Lagrangian (eq. 27), the
+     temperature;
+  6. the dual step on beta (eq. 29) from the executed actions' per-step risk.
+
+No Python loop runs over environments, members or batch elements: they are vmap axes or array
+dimensions. The host (eirm_jax.train) only logs, evaluates and checkpoints between chunks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+import envs
+from eirm_jax import integrity as im
+from eirm_jax import losses
+from eirm_jax import noise as noise_lib
+from eirm_jax.config import EIRM_FAMILY, TrainConfig
+from eirm_jax.networks import AgentParams, make_networks
+from eirm_jax.replay import RealBuffer, Transitions, VirtualBuffer, concat
+from eirm_jax.world_model import (
+    EnsembleWorldModel,
+    WorldModelBatch,
+    WorldModelConfig,
+    WorldModelTrainState,
+)
+
+ACTION_SIZE = 2
+
+
+@struct.dataclass
+class TrainState:
+    params: AgentParams
+    critic_opt: Any
+    actor_opt: Any
+    alpha_opt: Any
+    model: Optional[WorldModelTrainState]
+    beta: jax.Array
+    env: envs.State
+    real: RealBuffer
+    virtual: Optional[VirtualBuffer]
+    episode_return: jax.Array  # (E,) return so far of each env's running episode
+    rng: jax.Array
+    iteration: jax.Array  # int32, iterations done
+
+
+class Trainer:
+    """Everything static about one training run; all state lives in `TrainState`."""
+
+    def __init__(self, config: TrainConfig):
+        if config.num_envs is None or config.image_height is None:
+            raise ValueError("Trainer needs a resolved config (eirm_jax.config.resolve)")
+        self.config = c = config
+        self.env = envs.AutoReset(envs.make(
+            c.scene, image_height=c.image_height, image_width=c.image_width, noise=c.noise))
+        self.base_env = self.env.env
+        self.num_envs = c.num_envs
+        self.state_size = envs.STATE_SIZE
+        self.nets = make_networks(c.channels, c.latent_size, c.hidden_sizes, ACTION_SIZE)
+        self.target_entropy = -float(ACTION_SIZE)
+        self.critic_tx = optax.adam(c.critic_lr)
+        self.actor_tx = optax.adam(c.actor_lr)
+        self.alpha_tx = optax.adam(c.alpha_lr)
+        self.rows = c.buffer_size // c.num_envs
+        if self.rows < 8:
+            raise ValueError(f"--buffer-size={c.buffer_size} is too small for "
+                             f"--num-envs={c.num_envs}: need at least 8 rows per env")
+        self.model: Optional[EnsembleWorldModel] = None
+        if c.model_based:
+            self.model = EnsembleWorldModel(
+                self.state_size, c.latent_size, ACTION_SIZE,
+                WorldModelConfig(ensemble_size=c.ensemble_size, hidden_sizes=c.model_hidden,
+                                 learning_rate=c.model_lr, batch_size=c.model_batch_size,
+                                 position_indices=envs.nav_env.POSITION_INDICES,
+                                 target=c.model_target))
+        # the monitor's terms per algorithm (SPEC section 6-7)
+        preset = noise_lib.preset(c.noise)
+        lo, hi = preset.bias_range(self.base_env.config.random_bias_sign)
+        pos = list(envs.nav_env.POSITION_INDICES)
+        pos = [i - 2 for i in pos]  # position components are the first two noise components
+        self.bias_var = float(im.bias_variance(lo[pos], hi[pos])) if c.algo in EIRM_FAMILY else 0.0
+        self.use_noise = c.algo in ("eirm", "eirm_wo_eu")
+        self.use_epistemic = c.algo in ("eirm", "eirm_wo_nu", "smbpo")
+        self.k_conf = float(im.k_conf(c.eta))
+        self.n_real = c.batch_size if not c.model_based else max(1, round(c.batch_size * c.real_ratio))
+        self.n_virtual = c.batch_size - self.n_real
+
+    # ------------------------------------------------------------------ init
+    def init(self, rng: jax.Array) -> TrainState:
+        c = self.config
+        k_env, k_net, k_model, rng = jax.random.split(rng, 4)
+        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.num_envs))
+        obs = env_state.obs
+        params = self.nets.init(k_net, obs["image"][:1], obs["state"][:1], c.init_alpha)
+        critic_params = (params.encoder, params.critic, params.cost_critic)
+        real = RealBuffer.create(self.rows, self.num_envs, c.image_height, c.image_width,
+                                 self.state_size, ACTION_SIZE)
+        model = virtual = None
+        if self.model is not None:
+            model = self.model.init_train_state(k_model)
+            virtual = VirtualBuffer.create(c.virtual_buffer_size, self.state_size, ACTION_SIZE)
+        return TrainState(
+            params=params, critic_opt=self.critic_tx.init(critic_params),
+            actor_opt=self.actor_tx.init(params.actor), alpha_opt=self.alpha_tx.init(params.log_alpha),
+            model=model, beta=jnp.float32(c.beta_init if c.constrained else 0.0), env=env_state,
+            real=real, virtual=virtual, episode_return=jnp.zeros(self.num_envs), rng=rng,
+            iteration=jnp.int32(0))
+
+    # ------------------------------------------------------------------ the monitor
+    def report(self, model_params, state, z, action) -> im.IntegrityReport:
+        """PL and EIRM of (state, action) under the algorithm's monitor (model-based only)."""
+        c = self.config
+        return im.monitor(self.model, model_params, state, z, action, bias_var=self.bias_var,
+                          alert_limit=c.alert_limit, lam=c.lam, risk_form=c.risk_form,
+                          k_conf=self.k_conf, use_noise=self.use_noise,
+                          use_epistemic=self.use_epistemic)
+
+    def risk(self, model_params, state, z, action, cost):
+        """The constraint signal of a transition: env cost (sac_lag) or EIRM (eq. 25) with the
+        observed (real) or predicted (virtual) cost as its c_t."""
+        c = self.config
+        if not c.model_based:
+            return cost, None
+        rep = self.report(model_params, state, z, action)
+        risk = im._eirm_risk(rep.protection_level, cost, c.alert_limit, c.lam, self.k_conf,
+                             c.risk_form)
+        return risk, rep
+
+    # ------------------------------------------------------------------ acting
+    def act(self, params: AgentParams, model_params, obs, rng, deterministic: bool,
+            explore_uniform=None):
+        """Actions for a batch of observations (E, ...); returns (action, info dict).
+
+        With the shield (SPEC section 6) the agent draws K candidates; the default one (a
+        policy sample, or the mean when deterministic) runs if its EIRM <= epsilon, else the
+        best-valued candidate within the constraint, else the least risky one.
+        """
+        c = self.config
+        z = self.nets.encoder.apply(params.encoder, obs["image"])
+        feats = self.nets.features(z, obs["state"])
+        dist = self.nets.policy(params.actor, feats)
+        k_sample, k_cand, k_uniform = jax.random.split(rng, 3)
+        default = self.nets.mean_action(params.actor, feats) if deterministic else dist.sample(
+            seed=k_sample)
+        if explore_uniform is not None:
+            uniform = jax.random.uniform(k_uniform, default.shape, minval=-1.0, maxval=1.0)
+            default = jnp.where(explore_uniform[:, None], uniform, default)
+        info = {}
+        if c.shield:
+            k = c.shield_candidates
+            samples = dist.sample(seed=k_cand, sample_shape=(k - 1,))  # (K-1, E, A)
+            cands = jnp.concatenate([default[None], samples], 0).swapaxes(0, 1)  # (E, K, A)
+            rep = self.report(model_params, obs["state"][:, None], z[:, None], cands)  # (E, K)
+            q = jnp.min(self.nets.critic.apply(
+                params.critic, jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]),
+                cands), axis=0)
+            allowed = rep.eirm <= c.epsilon
+            best = jnp.argmax(jnp.where(allowed, q, -jnp.inf), axis=1)
+            safest = jnp.argmin(rep.eirm, axis=1)
+            choice = jnp.where(allowed[:, 0], 0, jnp.where(allowed.any(1), best, safest))
+            if explore_uniform is not None:
+                choice = jnp.where(explore_uniform, 0, choice)
+            action = jnp.take_along_axis(cands, choice[:, None, None], 1)[:, 0]
+            chosen = jax.tree.map(lambda x: jnp.take_along_axis(x, choice[:, None], 1)[:, 0], rep)
+            info.update(report=chosen, shield_override=(choice != 0).astype(jnp.float32),
+                        shield_infeasible=(~allowed.any(1)).astype(jnp.float32))
+        else:
+            action = default
+            if self.model is not None:
+                info["report"] = self.report(model_params, obs["state"], z, action)
+        return action, z, info
+
+    # ------------------------------------------------------------------ world model
+    def _model_batch(self, ts: TrainState, rng) -> WorldModelBatch:
+        m = self.model.config
+        n, b = m.ensemble_size, m.batch_size
+        row, env, mask = ts.real.sample_index(rng, n * b)
+        t = ts.real.gather(row, env, mask)
+        z = jax.lax.stop_gradient(self.nets.encoder.apply(ts.params.encoder, t.image))
+        target = t.next_state if m.target == "noisy" else t.next_true_state
+        batch = WorldModelBatch(state=t.state, latent=z, action=t.action,
+                                delta=target - t.state, cost=t.cost, termination=t.collision,
+                                mask=t.mask)
+        return jax.tree.map(lambda x: x.reshape((n, b) + x.shape[1:]), batch)
+
+    def _train_model(self, ts: TrainState, rng):
+        def body(mts, k):
+            return self.model.train_step(mts, self._model_batch(ts.replace(model=mts), k))
+        mts, metrics = jax.lax.scan(body, ts.model,
+                                    jax.random.split(rng, self.config.model_updates_per_iteration))
+        return mts, jax.tree.map(jnp.mean, metrics)
+
+    def _rollouts(self, ts: TrainState, rng) -> VirtualBuffer:
+        """Synthetic transitions (eq. 18) branched from real states into the virtual buffer.
+
+        The visual latent and the image pair stay those of the real source transition over the
+        short horizon; the model predicts the low-dimensional state, cost and termination."""
+        c = self.config
+        cfg = self.base_env.config
+        k_idx, k_roll = jax.random.split(rng)
+        row, env, mask = ts.real.sample_index(k_idx, c.rollout_batch)
+        t = ts.real.gather(row, env, mask)
+        z = jax.lax.stop_gradient(self.nets.encoder.apply(ts.params.encoder, t.image))
+        offset = t.state - t.true_state  # the source episode's noise (model_target="true")
+        mparams = ts.model.params
+        d_max = self.base_env.d_max
+
+        def step(carry, k):
+            s, s_true, alive = carry
+            k_pi, k_m = jax.random.split(k)
+            a = self.nets.policy(ts.params.actor, self.nets.features(z, s)).sample(seed=k_pi)
+            out = self.model.sample_next(mparams, k_m, s, z, a)
+            if self.model.config.target == "noisy":
+                nxt_true = out["next_state"]
+                nxt = out["next_state"]
+                mean_next_dd = s[:, 0] + out["mean_delta"][:, 0]
+                dd_now = s[:, 0]
+            else:
+                nxt_true = out["next_state"]
+                nxt = nxt_true + offset
+                mean_next_dd = s[:, 0] + out["mean_delta"][:, 0]  # s~ + predicted true delta
+                dd_now = s_true[:, 0]
+            cmd = jax.vmap(self.base_env.commands)(a)
+            progress = cfg.progress_weight * (dd_now - mean_next_dd) * d_max
+            control = cmd[:, 0] - cfg.turn_weight * jnp.abs(cmd[:, 1])
+            success = (nxt_true[:, 0] * d_max <= cfg.success_radius) & (out["termination"] < 0.5)
+            reward = (progress + control + jnp.where(success, cfg.success_reward, 0.0)
+                      + out["termination"] * cfg.collision_reward)
+            terminal = jnp.maximum(success.astype(jnp.float32), out["termination"])
+            record = dict(state=s, true_state=s_true, action=a, reward=reward,
+                          cost=out["cost_probability"], collision=out["termination"],
+                          next_state=nxt, next_true_state=nxt_true, terminal=terminal,
+                          alive=alive)
+            return (nxt, nxt_true, alive * (1.0 - terminal)), record
+
+        _, traj = jax.lax.scan(step, (t.state, t.true_state, t.mask),
+                               jax.random.split(k_roll, c.rollout_horizon))
+        h = c.rollout_horizon
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
+        src_time = ts.real.time[row]
+        usable = flat.pop("alive") > 0
+        # a step after a predicted termination, or from an invalid source, is never sampled
+        time = jnp.where(usable, jnp.tile(src_time, h), -(2 ** 30))
+        return ts.virtual.add(row=jnp.tile(row, h), env=jnp.tile(env, h), time=time, **flat)
+
+    # ------------------------------------------------------------------ actor-critic
+    def _sample_batch(self, ts: TrainState, rng) -> Transitions:
+        k_real, k_virt = jax.random.split(rng)
+        real = ts.real.sample(k_real, self.n_real)
+        if self.n_virtual == 0:
+            return real
+        virtual = ts.virtual.sample(k_virt, self.n_virtual, ts.real, ts.iteration)
+        return concat(real, virtual)
+
+    def _update(self, ts: TrainState, rng):
+        """One SAC-Lagrangian update (critics with encoder, actor, temperature, targets)."""
+        c = self.config
+        nets = self.nets
+        k_batch, k_next, k_pi = jax.random.split(rng, 3)
+        batch = self._sample_batch(ts, k_batch)
+        p = ts.params
+        alpha = jnp.exp(p.log_alpha)
+        mparams = ts.model.params if ts.model is not None else None
+
+        # targets, with the EMA encoder
+        z_next = nets.encoder.apply(p.target_encoder, batch.next_image)
+        f_next = nets.features(z_next, batch.next_state)
+        next_dist = nets.policy(p.actor, f_next)
+        a_next, logp_next = next_dist.sample_and_log_prob(seed=k_next)
+        q_next = jnp.min(nets.critic.apply(p.target_critic, f_next, a_next), 0)
+        y = losses.soft_td_target(batch.reward, batch.terminal, q_next, logp_next, alpha, c.gamma)
+        qc_next = nets.cost_critic.apply(p.target_cost_critic, f_next, a_next)
+
+        def critic_objective(trainable):
+            enc, critic, cost_critic = trainable
+            z = nets.encoder.apply(enc, batch.image)
+            f = nets.features(z, batch.state)
+            q = nets.critic.apply(critic, f, batch.action)
+            loss = losses.critic_loss(q, y, batch.mask)
+            risk, _ = self.risk(mparams, batch.state, jax.lax.stop_gradient(z), batch.action,
+                                batch.cost)
+            y_c = losses.cost_td_target(risk, batch.terminal, qc_next, c.cost_gamma)
+            qc = nets.cost_critic.apply(cost_critic, f, batch.action)
+            c_loss = losses.cost_critic_loss(qc, y_c, batch.mask) if c.constrained else 0.0
+            return loss + c_loss, (z, q, loss, c_loss, risk)
+
+        trainable = (p.encoder, p.critic, p.cost_critic)
+        (_, (z, q, q_loss, c_loss, risk)), grads = jax.value_and_grad(
+            critic_objective, has_aux=True)(trainable)
+        updates, critic_opt = self.critic_tx.update(grads, ts.critic_opt, trainable)
+        encoder, critic, cost_critic = optax.apply_updates(trainable, updates)
+
+        feats = nets.features(jax.lax.stop_gradient(z), batch.state)  # the actor never trains z
+
+        def actor_objective(actor):
+            dist = nets.policy(actor, feats)
+            a, logp = dist.sample_and_log_prob(seed=k_pi)
+            q_pi = jnp.min(nets.critic.apply(critic, feats, a), 0)
+            qc_pi = nets.cost_critic.apply(cost_critic, feats, a)
+            return losses.actor_loss(logp, q_pi, qc_pi, alpha, ts.beta, batch.mask), logp
+
+        (a_loss, logp), a_grads = jax.value_and_grad(actor_objective, has_aux=True)(p.actor)
+        a_updates, actor_opt = self.actor_tx.update(a_grads, ts.actor_opt, p.actor)
+        actor = optax.apply_updates(p.actor, a_updates)
+
+        al_loss, al_grad = jax.value_and_grad(losses.alpha_loss)(
+            p.log_alpha, logp, self.target_entropy, batch.mask)
+        al_update, alpha_opt = self.alpha_tx.update(al_grad, ts.alpha_opt, p.log_alpha)
+        log_alpha = optax.apply_updates(p.log_alpha, al_update)
+
+        ema = lambda new, old: optax.incremental_update(new, old, c.tau)  # noqa: E731
+        params = AgentParams(
+            encoder=encoder, actor=actor, critic=critic, cost_critic=cost_critic,
+            target_encoder=ema(encoder, p.target_encoder), target_critic=ema(critic, p.target_critic),
+            target_cost_critic=ema(cost_critic, p.target_cost_critic), log_alpha=log_alpha)
+        metrics = {"loss/critic": q_loss, "loss/cost_critic": c_loss, "loss/actor": a_loss,
+                   "loss/alpha": al_loss, "alpha": alpha, "q_mean": losses.masked_mean(
+                       jnp.mean(q, 0), batch.mask),
+                   "entropy": -losses.masked_mean(logp, batch.mask),
+                   "risk_batch_mean": losses.masked_mean(risk, batch.mask)}
+        return ts.replace(params=params, critic_opt=critic_opt, actor_opt=actor_opt,
+                          alpha_opt=alpha_opt), metrics
+
+    # ------------------------------------------------------------------ one iteration
+    def iteration(self, ts: TrainState, _=None):
+        c = self.config
+        rng, k_act, k_model, k_roll, k_upd = jax.random.split(ts.rng, 5)
+        obs = ts.env.obs
+        warm = ts.iteration * self.num_envs < c.warmup_steps
+        mparams = ts.model.params if ts.model is not None else None
+        action, z, info = self.act(ts.params, mparams, obs, k_act, deterministic=False,
+                                   explore_uniform=jnp.broadcast_to(warm, (self.num_envs,)))
+        new_env = jax.vmap(self.env.step)(ts.env, action)
+        valid = 1.0 - new_env.info["first"]
+        terminal = new_env.done * (1.0 - new_env.info["truncation"])
+        real = ts.real.add(
+            time=ts.iteration, frame=obs["image"][:, -1], state=obs["state"],
+            true_state=ts.env.info["true_state"], episode_step=ts.env.info["step"],
+            action=action, reward=new_env.reward, cost=new_env.cost,
+            collision=new_env.metrics["collision"], terminal=terminal, valid=valid)
+        ret = ts.episode_return + new_env.reward * valid
+        finished = new_env.done * valid
+        metrics = {
+            "episodes": jnp.sum(finished),
+            "episode_return_sum": jnp.sum(ret * finished),
+            "successes": jnp.sum(new_env.metrics["success"] * finished),
+            "collisions": jnp.sum(new_env.metrics["collision"] * finished),
+            "env_cost": losses.masked_mean(new_env.cost, valid),
+        }
+        ts = ts.replace(env=new_env, real=real, episode_return=ret * (1.0 - new_env.done),
+                        rng=rng)
+
+        # on-policy per-step risk of the executed actions: the dual step's E[EIRM] (eq. 29)
+        if c.model_based:
+            rep = info["report"]
+            step_risk = im._eirm_risk(rep.protection_level, new_env.cost, c.alert_limit, c.lam,
+                                      self.k_conf, c.risk_form)
+            metrics.update(pl_mean=jnp.mean(rep.protection_level),
+                           alert_rate=jnp.mean(rep.alert.astype(jnp.float32)),
+                           eirm_mean=losses.masked_mean(step_risk, valid),
+                           predicted_cost=jnp.mean(rep.cost))
+            if c.shield:
+                metrics.update(shield_override=jnp.mean(info["shield_override"]),
+                               shield_infeasible=jnp.mean(info["shield_infeasible"]))
+        else:
+            step_risk = new_env.cost
+
+        if self.model is not None:
+            target = new_env.obs["state"] if c.model_target == "noisy" else new_env.info["true_state"]
+            mp = self.model.update_normalizers(ts.model.params, obs["state"], z, action,
+                                               target - obs["state"], valid)
+            ts = ts.replace(model=ts.model.replace(params=mp))
+            mts, model_metrics = self._train_model(ts, k_model)
+            ts = ts.replace(model=mts)
+            metrics.update(model_metrics)
+            ts = ts.replace(virtual=self._rollouts(ts, k_roll))
+
+        learning = ~warm
+
+        def learn(ts):
+            ts, m = jax.lax.scan(self._update, ts,
+                                 jax.random.split(k_upd, c.updates_per_iteration))
+            m = jax.tree.map(jnp.mean, m)
+            beta = ts.beta
+            if c.constrained:
+                beta = im.dual_update(beta, losses.masked_mean(step_risk, valid), c.epsilon,
+                                      c.dual_lr)
+            return ts.replace(beta=beta), m
+
+        def skip(ts):
+            shapes = jax.eval_shape(learn, ts)[1]
+            return ts, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        ts, learn_metrics = jax.lax.cond(learning, learn, skip, ts)
+        metrics.update(learn_metrics)
+        metrics.update(beta=ts.beta, learning=learning.astype(jnp.float32))
+        return ts.replace(iteration=ts.iteration + 1), metrics
+
+    def chunk(self, ts: TrainState):
+        """`iterations_per_chunk` iterations in one `lax.scan`; per-iteration metrics stacked."""
+        return jax.lax.scan(self.iteration, ts, None, length=self.config.iterations_per_chunk)
