@@ -3,6 +3,10 @@
 Orbax writes each checkpoint into a temporary directory and renames it into place once complete,
 so a run killed mid-write leaves the previous checkpoint as the latest one; `latest_step` only
 ever sees finished checkpoints. The resolved config is saved as JSON beside them.
+
+The state is stored as a flat dict keyed by each leaf's path. Orbax cannot store zero-size
+arrays (MJX's Data has several, e.g. `act` for a model without activations); those carry no
+values and are taken from the restoring run's own template.
 """
 
 from __future__ import annotations
@@ -41,26 +45,62 @@ class Checkpointer:
 
     def save(self, step: int, state: Any, meta: dict) -> None:
         self.manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
+            state=ocp.args.StandardSave(_pack(state)), meta=ocp.args.JsonSave(meta)))
         self.manager.wait_until_finished()
 
     def restore(self, step: int, like: Any) -> tuple[Any, dict]:
         """Restores into the structure, shapes and dtypes of `like` (a state or its eval_shape)."""
-        abstract = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype) if hasattr(x, "dtype") else x,
-            like)
+        template = _pack(like)
+        abstract = {k: jax.ShapeDtypeStruct(np.shape(x), x.dtype) for k, x in template.items()}
         try:
             out = self.manager.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+            packed = out["state"]
+            missing = sorted(set(template) - set(packed))
+            if missing:
+                raise KeyError(f"missing {missing[:3]}")
+            for k, x in template.items():
+                if np.shape(packed[k]) != np.shape(x) or packed[k].dtype != x.dtype:
+                    raise ValueError(f"{k}: stored {np.shape(packed[k])} {packed[k].dtype}, "
+                                     f"expected {np.shape(x)} {x.dtype}")
         except Exception as e:  # orbax raises many types; name the file and the cause
             raise CheckpointError(
                 f"checkpoint {self.directory / str(step)} cannot be restored into this run's "
                 f"state ({type(e).__name__}: {str(e).splitlines()[0][:300]}); it is malformed "
                 "or was written with a different config") from None
-        return out["state"], dict(out["meta"])
+        # put every array where the template's is: orbax attaches a sharding of its own, and the
+        # jitted chunk would see a new input signature and compile again
+        placed = {k: _place(np.asarray(v), template[k]) for k, v in packed.items()}
+        return _unpack(like, placed), dict(out["meta"])
 
     def close(self) -> None:
         self.manager.close()
+
+
+def _place(value: np.ndarray, like):
+    """`value` on the device the way `like` is: committed to its sharding, or uncommitted."""
+    committed = getattr(like, "committed", getattr(like, "_committed", False))
+    if committed and hasattr(like, "sharding"):
+        return jax.device_put(value, like.sharding)
+    return jax.device_put(value)
+
+
+def _leaves(tree):
+    return jax.tree_util.tree_flatten_with_path(tree)
+
+
+def _pack(tree) -> dict:
+    return {jax.tree_util.keystr(path): leaf for path, leaf in _leaves(tree)[0]
+            if np.size(leaf) > 0}
+
+
+def _unpack(like, packed: dict):
+    flat, treedef = _leaves(like)
+    leaves = []
+    for path, leaf in flat:
+        key = jax.tree_util.keystr(path)
+        leaves.append(packed[key] if key in packed else leaf)
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def load_config_json(path: pathlib.Path) -> dict:

@@ -9,6 +9,7 @@ compiles.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from typing import Optional
@@ -139,7 +140,8 @@ class TrainConfig:
     """K, candidate actions the shield considers."""
 
     def __post_init__(self):
-        validate(self)
+        if not _DEFERRED[0]:
+            validate(self)
 
     @property
     def seed_list(self) -> tuple[int, ...]:
@@ -169,6 +171,19 @@ class TrainConfig:
             if isinstance(raw.get(f.name), list):
                 raw[f.name] = tuple(raw[f.name])
         return cls(**raw)
+
+
+_DEFERRED = [False]
+
+
+@contextlib.contextmanager
+def deferred_validation():
+    """Builds configs without validating them (the CLI validates once, printing one line)."""
+    _DEFERRED[0] = True
+    try:
+        yield
+    finally:
+        _DEFERRED[0] = False
 
 
 def _fail(field: str, value, allowed: str):

@@ -22,7 +22,8 @@ import envs
 
 
 def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
-                   noise: Optional[str] = None):
+                   noise: Optional[str] = None, random_policy: bool = False):
+    """`random_policy=True` plays uniformly random actions instead (the baseline of tests)."""
     c = trainer.config
     env = envs.make(scene or c.scene, image_height=c.image_height, image_width=c.image_width,
                     noise=noise or c.noise)
@@ -34,7 +35,12 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
 
         def body(carry, k):
             state, alive, totals = carry
-            action, _, info = trainer.act(params, model_params, state.obs, k, deterministic=True)
+            if random_policy:
+                action = jax.random.uniform(k, (episodes, 2), minval=-1.0, maxval=1.0)
+                info = {}
+            else:
+                action, _, info = trainer.act(params, model_params, state.obs, k,
+                                              deterministic=True)
             nxt = jax.vmap(env.step)(state, action)
             live = alive.astype(jnp.float32)
             speed = nxt.metrics["speed"]

@@ -254,7 +254,8 @@ def run(config, log=print) -> dict:
     checkpointer.close()
     if rows:
         plot_curves(rows, out / "training_curves.png", f"{config.algo} on {config.scene}")
-    summary = {"out": str(out), "chunks": chunk_index, "rows": len(rows),
+    summary = {"out": str(out), "chunks": chunk_index, "rows": len(rows), "metrics": rows,
+               "chunk_compilations": chunk._cache_size(),
                "first_chunk_s": compile_s, "total_s": time.perf_counter() - t0,
                "final_eval": final_eval}
     return summary
@@ -264,10 +265,12 @@ def main(argv=None) -> int:
     import tyro
 
     from eirm_jax.checkpoint import CheckpointError
-    from eirm_jax.config import TrainConfig
+    from eirm_jax.config import TrainConfig, deferred_validation, validate
 
-    try:
+    with deferred_validation():
         config = tyro.cli(TrainConfig, args=argv, description=__doc__.split("\n")[0])
+    try:
+        validate(config)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -342,8 +342,10 @@ class NavEnv:
         progress = cfg.progress_weight * (info["prev_distance"] - distance)
         command = info["command"]
         control = command[0] - cfg.turn_weight * jnp.abs(command[1])
-        r_success = jnp.where(success, cfg.success_reward, 0.0)
-        r_collision = jnp.where(collision, cfg.collision_reward, 0.0)
+        # explicit dtypes: a weakly typed leaf in the state would make a checkpoint-restored
+        # state (always strongly typed) compile anew
+        r_success = jnp.where(success, cfg.success_reward, 0.0).astype(jnp.float32)
+        r_collision = jnp.where(collision, cfg.collision_reward, 0.0).astype(jnp.float32)
         reward = progress + control + r_success + r_collision
 
         terminated = success | collision

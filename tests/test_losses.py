@@ -1,0 +1,55 @@
+"""Each loss against a hand-computed value on a tiny batch."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eirm_jax import losses
+
+
+def test_soft_td_target():
+    y = losses.soft_td_target(jnp.array([1.0, 1.0]), jnp.array([0.0, 1.0]), jnp.array([2.0, 2.0]),
+                              jnp.array([-1.0, -1.0]), 0.5, 0.9)
+    # 1 + 0.9 * (2 - 0.5 * -1) = 3.25; a terminal transition does not bootstrap
+    np.testing.assert_allclose(y, [3.25, 1.0])
+
+
+def test_cost_td_target():
+    y = losses.cost_td_target(jnp.array([0.3, 0.3]), jnp.array([0.0, 1.0]), jnp.array([2.0, 2.0]),
+                              0.5)
+    np.testing.assert_allclose(y, [1.3, 0.3])
+
+
+def test_critic_loss_masks_and_sums_twins():
+    q = jnp.array([[1.0, 2.0, 9.0], [0.0, 2.0, 9.0]])  # (2 twins, 3 samples)
+    target = jnp.array([1.0, 1.0, 0.0])
+    mask = jnp.array([1.0, 1.0, 0.0])  # the third sample weighs nothing
+    # sample 0: 0.5 * (0 + 1) = 0.5; sample 1: 0.5 * (1 + 1) = 1.0; mean = 0.75
+    assert float(losses.critic_loss(q, target, mask)) == pytest.approx(0.75)
+    # no gradient through the target
+    g = jax.grad(lambda t: losses.critic_loss(q, t, mask))(target)
+    assert np.all(np.asarray(g) == 0)
+
+
+def test_actor_loss():
+    logp = jnp.array([-1.0, -2.0])
+    q = jnp.array([3.0, 1.0])
+    qc = jnp.array([0.5, 0.1])
+    # mean(0.2 * logp - q + 2 * qc) = mean([-0.2 - 3 + 1, -0.4 - 1 + 0.2]) = mean([-2.2, -1.2])
+    assert float(losses.actor_loss(logp, q, qc, 0.2, 2.0, jnp.ones(2))) == pytest.approx(-1.7)
+    # beta pushes the policy away from costly actions: d loss / d qc = beta / B
+    g = jax.grad(lambda c: losses.actor_loss(logp, q, c, 0.2, 2.0, jnp.ones(2)))(qc)
+    np.testing.assert_allclose(g, [1.0, 1.0])
+
+
+def test_alpha_loss_direction():
+    target_entropy = -2.0
+    # entropy too low (log pi = 1 > -H_target... i.e. log pi + H_target > 0): alpha must grow
+    g = jax.grad(losses.alpha_loss)(jnp.log(0.1), jnp.array([3.0]), target_entropy, jnp.ones(1))
+    assert float(g) < 0  # gradient descent raises log_alpha
+    g = jax.grad(losses.alpha_loss)(jnp.log(0.1), jnp.array([1.0]), target_entropy, jnp.ones(1))
+    assert float(g) > 0
+    # value: -alpha * (log pi + H_target) = -0.1 * (3 - 2)
+    assert float(losses.alpha_loss(jnp.log(0.1), jnp.array([3.0]), target_entropy,
+                                   jnp.ones(1))) == pytest.approx(-0.1, rel=1e-5)

@@ -1,0 +1,82 @@
+"""Replay buffers: frame stacks rebuilt from single frames match the env's stacks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from eirm_jax.replay import RealBuffer, VirtualBuffer
+
+T, E, H, W, S, A = 10, 3, 2, 2, 4, 2
+
+
+def _simulate(rng, steps):
+    """Episodes of random length per env; frame value = unique id of (time, env)."""
+    buf = RealBuffer.create(T, E, H, W, S, A)
+    ep_step = np.zeros(E, np.int32)
+    history = []  # per time: (stack (E,3), ep_step, done)
+    stacks = np.zeros((E, 3), np.int64)
+    for t in range(steps):
+        frame_id = t * E + np.arange(E) + 1
+        first = ep_step == 0
+        stacks = np.where(first[:, None], frame_id[:, None].repeat(3, 1),
+                          np.concatenate([stacks[:, 1:], frame_id[:, None]], 1))
+        done_next = rng.random(E) < 0.25
+        valid = np.ones(E)
+        history.append((stacks.copy(), ep_step.copy(), done_next.copy()))
+        frames = np.broadcast_to((frame_id % 256)[:, None, None, None], (E, H, W, 3))
+        buf = buf.add(time=t, frame=jnp.asarray(frames, jnp.uint8),
+                      state=jnp.full((E, S), t, jnp.float32), true_state=jnp.zeros((E, S)),
+                      episode_step=jnp.asarray(ep_step), action=jnp.zeros((E, A)),
+                      reward=jnp.full((E,), t, jnp.float32), cost=jnp.zeros(E),
+                      collision=jnp.zeros(E), terminal=jnp.zeros(E),
+                      valid=jnp.asarray(1.0 - done_next.astype(np.float32)))
+        # the step after done is a reset call: next observation starts a new episode
+        ep_step = np.where(done_next, 0, ep_step + 1)
+    return buf, history
+
+
+def test_stacks_match_the_env():
+    rng = np.random.default_rng(0)
+    steps = 23  # wraps the ring twice
+    buf, history = _simulate(rng, steps)
+    for age in range(1, int(buf.max_age()) + 1):
+        t = steps - 1 - age
+        row = t % T
+        rows = jnp.full((E,), row)
+        envs = jnp.arange(E)
+        tr = buf.gather(rows, envs, jnp.ones(E))
+        stack, _, done = history[t]
+        got = np.asarray(tr.image)[:, :, 0, 0, 0]
+        np.testing.assert_array_equal(got, stack % 256)
+        ok = ~done
+        next_stack = history[t + 1][0]
+        np.testing.assert_array_equal(np.asarray(tr.next_image)[ok, :, 0, 0, 0], next_stack[ok] % 256)
+        np.testing.assert_array_equal(np.asarray(tr.mask), ok.astype(np.float32))
+        np.testing.assert_allclose(np.asarray(tr.next_state)[:, 0], t + 1)
+
+
+def test_sampling_stays_in_the_window():
+    buf, _ = _simulate(np.random.default_rng(1), 17)
+    row, env, mask = buf.sample_index(jax.random.PRNGKey(0), 2000)
+    age = (int(buf.cursor) - 1 - np.asarray(row)) % T
+    assert age.min() >= 1 and age.max() <= int(buf.max_age())
+    assert set(np.unique(np.asarray(env))) == set(range(E))
+    empty = RealBuffer.create(T, E, H, W, S, A)
+    assert float(empty.sample_index(jax.random.PRNGKey(0), 8)[2].sum()) == 0
+
+
+def test_virtual_buffer_masks_overwritten_sources():
+    buf, _ = _simulate(np.random.default_rng(2), 12)
+    vb = VirtualBuffer.create(6, S, A)
+    now = 11
+    rows = jnp.array([(now - 2) % T, (now - 9) % T])  # ages 2 (fresh) and 9 (too old)
+    vb = vb.add(row=rows, env=jnp.array([0, 1]), time=jnp.array([now - 2, now - 9]),
+                state=jnp.zeros((2, S)), true_state=jnp.zeros((2, S)), action=jnp.zeros((2, A)),
+                reward=jnp.array([1.0, 2.0]), cost=jnp.zeros(2), collision=jnp.zeros(2),
+                next_state=jnp.zeros((2, S)), next_true_state=jnp.zeros((2, S)),
+                terminal=jnp.zeros(2))
+    tr = vb.sample(jax.random.PRNGKey(0), 400, buf, now)
+    reward, mask = np.asarray(tr.reward), np.asarray(tr.mask)
+    assert set(np.unique(reward)) == {1.0, 2.0}  # only the two written entries are drawn
+    assert np.all(mask[reward == 1.0] == 1) and np.all(mask[reward == 2.0] == 0)
+    assert np.all(np.asarray(tr.virtual) == 1)

@@ -1,0 +1,200 @@
+"""End-to-end training on CPU: learning beats a random policy, no re-compilation, the CLI writes
+its outputs, resume repeats an uninterrupted run, NaN and bad input stop cleanly.
+
+The scene is an easy open layout (a 4 x 4 m room) registered from tests/assets through the public
+registry, the way a user adds a scene. Two learning runs (SAC, EIRM) are the costly part; the CLI
+tests use the EIRM run's exact config, so their compilations come from the persistent cache.
+"""
+
+import json
+import pathlib
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from envs.scene import SceneSpec, xml_dir
+
+ASSETS = pathlib.Path(__file__).parent / "assets"
+STEPS = 6000
+CONFIG = dict(
+    scene="open", noise="normal", image_height=8, image_width=10, num_envs=4,
+    iterations_per_chunk=25, updates_per_iteration=4, warmup_steps=400, buffer_size=8000,
+    virtual_buffer_size=2000, batch_size=64, model_batch_size=32, rollout_batch=32,
+    latent_size=16, hidden_sizes=(64, 64), model_hidden=(64, 64), channels=(8, 8, 8),
+    gamma=0.99, checkpoint_every=100, seed=0,
+)
+CHUNK_STEPS = CONFIG["iterations_per_chunk"] * CONFIG["num_envs"]
+
+
+@pytest.fixture(scope="module")
+def open_scene(tmp_path_factory):
+    d = tmp_path_factory.mktemp("open_scene")
+    shutil.copy(xml_dir() / "ugv.xml", d / "ugv.xml")
+    shutil.copy(ASSETS / "open.xml", d / "open.xml")
+    envs.register(SceneSpec(name="open", xml=str(d / "open.xml"), description="open 4 x 4 m room",
+                            alert_limit=0.5, min_start_goal_distance=1.0), overwrite=True)
+    return "open"
+
+
+def _cli_args(**overrides):
+    cfg = dict(CONFIG, **overrides)
+    args = []
+    for k, v in cfg.items():
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, bool):
+            args.append(flag if v else "--no-" + k.replace("_", "-"))
+        elif isinstance(v, tuple):
+            args += [flag] + [str(x) for x in v]
+        else:
+            args += [flag, str(v)]
+    return args
+
+
+@pytest.fixture(scope="module")
+def learned(open_scene, tmp_path_factory):
+    from eirm_jax.config import TrainConfig
+    from eirm_jax.train import run
+
+    out = {}
+    for algo in ("sac", "eirm"):
+        cfg = TrainConfig(algo=algo, total_steps=STEPS, eval_episodes=32,
+                          out=str(tmp_path_factory.mktemp(algo)), **CONFIG)
+        out[algo] = run(cfg, log=lambda m: None)
+    return out
+
+
+def test_learning_beats_random_policy(learned):
+    from eirm_jax.config import TrainConfig, resolve
+    from eirm_jax.evaluate import make_evaluator, summarize
+    from eirm_jax.trainer import Trainer
+
+    cfg, _ = resolve(TrainConfig(algo="sac", total_steps=STEPS, **CONFIG), "cpu")
+    trainer = Trainer(cfg)
+    evaluate, _ = make_evaluator(trainer, 64, random_policy=True)
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    random_sr = summarize(evaluate(ts.params, None, jax.random.PRNGKey(1))[0])["success_rate"]
+    for algo in ("sac", "eirm"):
+        final = learned[algo]["final_eval"][0]
+        assert final["success_rate"] >= random_sr + 0.3, (algo, final, random_sr)
+        assert final["success_rate"] >= 0.5, (algo, final)
+
+
+def test_no_recompilation_after_first_chunk(learned):
+    for algo in ("sac", "eirm"):
+        assert learned[algo]["chunks"] == STEPS // CHUNK_STEPS
+        assert learned[algo]["chunk_compilations"] == 1
+
+
+def test_metrics_and_dual_variable(learned):
+    need = {"step", "episode_reward", "success_rate", "collision_rate", "pl_mean", "alert_limit",
+            "beta", "eirm_mean", "loss_critic", "loss_actor", "loss_alpha", "loss_cost_critic",
+            "model_loss", "env_steps_per_s"}
+    rows = learned["eirm"]["metrics"]
+    assert need <= set(rows[0])
+    betas = np.array([r["beta"] for r in rows])
+    assert np.all(betas >= 0)
+    assert betas[-1] < betas[0]  # the constraint holds in the open room: beta relaxes
+    pl = [r["pl_mean"] for r in rows]
+    assert all(p > 0 for p in pl) and pl[-1] < pl[0]  # the model grows confident (Fig. 6)
+    assert all(r["pl_mean"] is None for r in learned["sac"]["metrics"])  # no model, no PL
+
+
+def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
+    from eirm_jax.train import TIMING_KEYS, main
+
+    out = tmp_path / "run"
+    common = dict(algo="eirm", eval_episodes=0, checkpoint_every=1, out=str(out))
+    assert main(_cli_args(total_steps=2 * CHUNK_STEPS, **common)) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["algo"] == "eirm" and cfg["alert_limit"] == 0.5 and cfg["shield"] is True
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [CHUNK_STEPS, 2 * CHUNK_STEPS]
+    assert (out / "checkpoints" / "2").is_dir()
+    assert (out / "training_curves.png").stat().st_size > 1000
+    # a second run into the same directory without --resume is refused; nothing is lost
+    assert main(_cli_args(total_steps=3 * CHUNK_STEPS, **common)) == 2
+    assert (out / "checkpoints" / "2").is_dir()
+    assert main(_cli_args(total_steps=3 * CHUNK_STEPS, resume=True, **common)) == 0
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    reference = learned["eirm"]["metrics"][:3]
+    assert len(rows) == 3
+    for got, ref in zip(rows, reference):
+        for key in ref:
+            if key in TIMING_KEYS:
+                continue
+            if ref[key] is None or isinstance(ref[key], str):
+                assert got[key] == ref[key], key
+            else:
+                assert got[key] == pytest.approx(ref[key], rel=1e-5, abs=1e-6), key
+
+
+def test_state_has_no_weak_types(open_scene):
+    """A checkpoint restores strongly typed arrays; a weakly typed leaf in the state would make
+    the resumed run compile its chunk again."""
+    from eirm_jax.config import TrainConfig, resolve
+    from eirm_jax.trainer import Trainer
+
+    cfg, _ = resolve(TrainConfig(algo="eirm", total_steps=STEPS, **CONFIG), "cpu")
+    shapes = jax.eval_shape(Trainer(cfg).init, jax.random.PRNGKey(0))
+    weak = [jax.tree_util.keystr(p) for p, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]
+            if leaf.weak_type]
+    assert weak == []
+
+
+def test_nan_stops_run_and_keeps_last_checkpoint(open_scene, learned, tmp_path, monkeypatch):
+    from eirm_jax.checkpoint import Checkpointer
+    from eirm_jax.config import TrainConfig
+    from eirm_jax.train import TrainingDiverged, run
+
+    real_get = jax.device_get
+    calls = {"n": 0}
+
+    def poisoned(x):
+        out = real_get(x)
+        if isinstance(out, dict) and "loss/critic" in out:
+            calls["n"] += 1
+            if calls["n"] == 2:
+                out["loss/critic"] = np.array(out["loss/critic"], copy=True)
+                out["loss/critic"][7] = np.nan
+        return out
+
+    monkeypatch.setattr(jax, "device_get", poisoned)
+    cfg = TrainConfig(algo="eirm", total_steps=3 * CHUNK_STEPS, eval_episodes=0, out=str(tmp_path),
+                      **dict(CONFIG, checkpoint_every=1))
+    with pytest.raises(TrainingDiverged, match=rf"loss/critic became nan at env step "
+                                               rf"{CHUNK_STEPS + 8 * CONFIG['num_envs']}"):
+        run(cfg, log=lambda m: None)
+    assert Checkpointer(tmp_path / "checkpoints").latest_step() == 1
+
+
+def test_bad_flags_are_refused(open_scene, capsys, tmp_path):
+    from eirm_jax.train import main
+
+    cases = [(["--algo", "ppo"], "--algo='ppo'"), (["--scene", "moon"], "--scene='moon'"),
+             (["--noise", "loud"], "--noise='loud'"), (["--num-envs", "-2"], "--num-envs=-2"),
+             (["--lam", "1.5"], "--lam=1.5"), (["--total-steps", "0"], "--total-steps=0"),
+             (["--gamma", "1.0"], "--gamma=1.0"), (["--seeds", "0,x"], "--seeds='0,x'"),
+             (["--algo", "sac", "--shield", "True"], "--shield=True")]
+    for args, message in cases:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    assert main(["--out", str(tmp_path / "none"), "--resume"]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
+
+
+def test_malformed_checkpoint_is_reported(open_scene, learned, tmp_path, capsys):
+    from eirm_jax.train import main
+
+    out = tmp_path / "run"
+    common = dict(algo="eirm", eval_episodes=0, checkpoint_every=1, out=str(out))
+    assert main(_cli_args(total_steps=CHUNK_STEPS, **common)) == 0
+    for f in (out / "checkpoints" / "1" / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0:
+            f.write_bytes(b"garbage")
+    capsys.readouterr()
+    assert main(_cli_args(total_steps=2 * CHUNK_STEPS, resume=True, **common)) == 2
+    assert "cannot be restored" in capsys.readouterr().err
