@@ -14,6 +14,13 @@ the real row they branched from for their images; one whose source row has since
 overwritten is masked out.
 
 All sampled batches carry a 0/1 `mask`; losses are mask-weighted means.
+
+Grouped sampling. The envs are split into G contiguous groups and a batch of B transitions is
+drawn as G x (B / G): sample (g, j) comes from an env of group g. Gathers are `vmap`ped over the
+group axis, so when the env axis is sharded over D devices (D dividing G) every gather reads only
+its own device's memory, and the sampled batch is sharded the same way: the program is written
+once, means the same on any number of devices, and communicates only to average gradients. The
+virtual buffer is laid out by the same groups, (G, V / G).
 """
 
 from __future__ import annotations
@@ -114,72 +121,113 @@ class RealBuffer:
             terminal=self.terminal[row, env], mask=mask * self.valid[row, env],
             virtual=jnp.zeros_like(mask))
 
-    def sample_index(self, rng, size: int):
-        """(row, env, mask) of `size` transitions drawn uniformly from the sampleable ones."""
+    def grouped(self, groups: int) -> "RealBuffer":
+        """A view whose (T, E, ...) leaves are (T, G, E / G, ...)."""
+        t, e = self.frames.shape[:2]
+        split = lambda x: x.reshape((t, groups, e // groups) + x.shape[2:])  # noqa: E731
+        return self.replace(**{f: split(getattr(self, f)) for f in _PER_ENV})
+
+    def sample_index(self, rng, groups: int, per_group: int):
+        """(row, env-within-group, mask), each (G, per_group), uniform over sampleable rows."""
         k_age, k_env = jax.random.split(rng)
         top = self.max_age()
-        age = jax.random.randint(k_age, (size,), 1, jnp.maximum(top, 1) + 1)
+        shape = (groups, per_group)
+        age = jax.random.randint(k_age, shape, 1, jnp.maximum(top, 1) + 1)
         row = (self.cursor - 1 - age) % self.rows
-        env = jax.random.randint(k_env, (size,), 0, self.frames.shape[1])
-        mask = jnp.where(top >= 1, 1.0, 0.0) * jnp.ones(size)
+        env = jax.random.randint(k_env, shape, 0, self.frames.shape[1] // groups)
+        mask = jnp.where(top >= 1, 1.0, 0.0) * jnp.ones(shape)
         return row, env, mask
 
-    def sample(self, rng, size: int) -> Transitions:
-        return self.gather(*self.sample_index(rng, size))
+    def sample(self, rng, size: int, groups: int) -> Transitions:
+        """`size` transitions as G groups of size / G; leading axis `size`, group-major."""
+        idx = self.sample_index(rng, groups, size // groups)
+        return self.gather_grouped(groups, *idx)
+
+    def gather_grouped(self, groups: int, row, env, mask) -> Transitions:
+        """Gathers (G, n) indices group by group and flattens to (G * n,)."""
+        view = self.grouped(groups)
+        axes = self.replace(**{f: (1 if f in _PER_ENV else None) for f in _FIELDS})
+        out = jax.vmap(RealBuffer.gather, in_axes=(axes, 0, 0, 0))(view, row, env, mask)
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
+
+
+_FIELDS = ("frames", "state", "true_state", "episode_step", "action", "reward", "cost",
+           "collision", "terminal", "valid", "time", "cursor", "count")
+_PER_ENV = _FIELDS[:10]
 
 
 @struct.dataclass
 class VirtualBuffer:
-    row: jax.Array  # int32 (V,) source real row (for the images)
-    env: jax.Array  # int32 (V,)
-    time: jax.Array  # int32 (V,) iteration that wrote the source row
-    state: jax.Array  # (V, S)
-    true_state: jax.Array  # (V, S) (model_target="true": the predicted true state)
-    action: jax.Array  # (V, A)
-    reward: jax.Array  # (V,)
-    cost: jax.Array  # (V,) predicted cost probability
-    collision: jax.Array  # (V,)
-    next_state: jax.Array  # (V, S)
-    next_true_state: jax.Array  # (V, S)
-    terminal: jax.Array  # (V,)
-    cursor: jax.Array
+    """Synthetic transitions laid out as (G, V / G): group g holds those branched from env group
+    g's real transitions, and `env` is the env's index within its group."""
+
+    row: jax.Array  # int32 (G, n) source real row (for the images)
+    env: jax.Array  # int32 (G, n) source env within the group
+    time: jax.Array  # int32 (G, n) iteration that wrote the source row
+    state: jax.Array  # (G, n, S)
+    true_state: jax.Array  # (G, n, S) (model_target="true": the predicted true state)
+    action: jax.Array  # (G, n, A)
+    reward: jax.Array  # (G, n)
+    cost: jax.Array  # (G, n) predicted cost probability
+    collision: jax.Array  # (G, n)
+    next_state: jax.Array  # (G, n, S)
+    next_true_state: jax.Array  # (G, n, S)
+    terminal: jax.Array  # (G, n)
+    cursor: jax.Array  # int32 (), shared by the groups
     count: jax.Array
 
     @classmethod
-    def create(cls, size: int, state_size: int, action_size: int) -> "VirtualBuffer":
-        z = lambda *s: jnp.zeros((size,) + s, jnp.float32)  # noqa: E731
-        i = jnp.zeros((size,), jnp.int32)
+    def create(cls, size: int, groups: int, state_size: int, action_size: int) -> "VirtualBuffer":
+        n = max(size // groups, 1)
+        z = lambda *s: jnp.zeros((groups, n) + s, jnp.float32)  # noqa: E731
+        i = jnp.zeros((groups, n), jnp.int32)
         return cls(row=i, env=i, time=i, state=z(state_size), true_state=z(state_size),
                    action=z(action_size), reward=z(), cost=z(), collision=z(),
                    next_state=z(state_size), next_true_state=z(state_size), terminal=z(),
                    cursor=jnp.int32(0), count=jnp.int32(0))
 
     @property
-    def size(self) -> int:
-        return self.row.shape[0]
+    def per_group(self) -> int:
+        return self.row.shape[1]
 
     def add(self, **batch) -> "VirtualBuffer":
-        """Writes a batch (leading axis n <= size) at the cursor, wrapping around."""
-        n = batch["row"].shape[0]
-        idx = (self.cursor + jnp.arange(n)) % self.size
-        new = {k: getattr(self, k).at[idx].set(v.astype(getattr(self, k).dtype))
+        """Writes a grouped batch (every leaf (G, n, ...), n <= V / G) at the cursor, wrapping."""
+        n = batch["row"].shape[1]
+        idx = (self.cursor + jnp.arange(n)) % self.per_group
+        new = {k: getattr(self, k).at[:, idx].set(v.astype(getattr(self, k).dtype))
                for k, v in batch.items()}
-        return self.replace(**new, cursor=(self.cursor + n) % self.size, count=self.count + n)
+        return self.replace(**new, cursor=(self.cursor + n) % self.per_group,
+                            count=self.count + n)
 
     def sample(self, rng, size: int, real: RealBuffer, now) -> Transitions:
-        filled = jnp.minimum(self.count, self.size)
-        i = jax.random.randint(rng, (size,), 0, jnp.maximum(filled, 1))
-        row, env = self.row[i], self.env[i]
-        # the source row still holds the frames this transition was made from
-        fresh = (now - self.time[i] <= real.rows - 4) & (real.time[row] == self.time[i])
-        mask = jnp.where(filled > 0, 1.0, 0.0) * fresh.astype(jnp.float32)
-        ep = real.episode_step[row, env]
-        return Transitions(
-            image=real._stack(row, env, ep), state=self.state[i], true_state=self.true_state[i],
-            action=self.action[i], reward=self.reward[i], cost=self.cost[i],
-            collision=self.collision[i], next_image=real._stack((row + 1) % real.rows, env, ep + 1),
-            next_state=self.next_state[i], next_true_state=self.next_true_state[i],
-            terminal=self.terminal[i], mask=mask, virtual=jnp.ones(size))
+        """`size` transitions, size / G per group, images from the (grouped) real buffer."""
+        groups = self.row.shape[0]
+        per = size // groups
+        filled = jnp.minimum(self.count, self.per_group)
+        i = jax.random.randint(rng, (groups, per), 0, jnp.maximum(filled, 1))
+        real_view = real.grouped(groups)
+        axes = real.replace(**{f: (1 if f in _PER_ENV else None) for f in _FIELDS})
+
+        def one_group(vb, rb, i):
+            row, env = vb.row[i], vb.env[i]
+            # the source row still holds the frames this transition was made from
+            fresh = (now - vb.time[i] <= rb.rows - 4) & (rb.time[row] == vb.time[i])
+            mask = jnp.where(filled > 0, 1.0, 0.0) * fresh.astype(jnp.float32)
+            ep = rb.episode_step[row, env]
+            return Transitions(
+                image=rb._stack(row, env, ep), state=vb.state[i], true_state=vb.true_state[i],
+                action=vb.action[i], reward=vb.reward[i], cost=vb.cost[i],
+                collision=vb.collision[i],
+                next_image=rb._stack((row + 1) % rb.rows, env, ep + 1),
+                next_state=vb.next_state[i], next_true_state=vb.next_true_state[i],
+                terminal=vb.terminal[i], mask=mask, virtual=jnp.ones(i.shape))
+
+        vaxes = self.replace(**{f: (0 if f not in ("cursor", "count") else None)
+                                for f in ("row", "env", "time", "state", "true_state", "action",
+                                          "reward", "cost", "collision", "next_state",
+                                          "next_true_state", "terminal", "cursor", "count")})
+        out = jax.vmap(one_group, in_axes=(vaxes, axes, 0))(self, real_view, i)
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
 
 
 def concat(a: Transitions, b: Transitions) -> Transitions:

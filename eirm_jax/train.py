@@ -135,6 +135,36 @@ def plot_curves(rows: list[dict], path: pathlib.Path, title: str) -> None:
     plt.close(fig)
 
 
+def build(trainer, seeds, devices: Optional[int] = None):
+    """Jitted `init(keys)` and `chunk(state)` over a ("data",) mesh of `devices` devices (default
+    all), with the state's shardings. The program is the same for any number of devices."""
+    import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    available = jax.devices()
+    n = devices or len(available)
+    if n > len(available):
+        raise ValueError(f"--devices={n} is invalid; allowed: 1 to {len(available)} "
+                         f"(the devices jax sees: {len(available)})")
+    if trainer.groups % n:
+        raise ValueError(
+            f"--devices={n} is invalid; allowed: a divisor of {trainer.groups}, the replay group "
+            "count gcd(num_envs, real/virtual batch, rollout batch, ensemble batch)")
+    mesh = Mesh(np.array(available[:n]), ("data",))
+    multi = len(seeds) > 1
+    init_fn = jax.vmap(trainer.init) if multi else trainer.init
+    chunk_fn = jax.vmap(trainer.chunk) if multi else trainer.chunk
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
+    keys = keys if multi else keys[0]
+    specs = trainer.partition_specs(jax.eval_shape(init_fn, keys), seed_axis=multi)
+    shardings = jax.tree.map(lambda sp: NamedSharding(mesh, sp), specs)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    init = jax.jit(init_fn, out_shardings=shardings)
+    chunk = jax.jit(chunk_fn, in_shardings=(shardings,), out_shardings=(shardings, replicated),
+                    donate_argnums=0)
+    return init, chunk, keys, mesh
+
+
 def run(config, log=print) -> dict:
     """Trains with a (possibly unresolved) `TrainConfig`; returns a summary dict."""
     import jax
@@ -166,22 +196,14 @@ def run(config, log=print) -> dict:
     elif ckpt_dir.exists() and any(ckpt_dir.iterdir()):
         raise CheckpointError(f"{out} already holds checkpoints; pass --resume to continue it or "
                               "choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(cfg_path, config.to_json())
-
     seeds = config.seed_list
     trainer = Trainer(config)
-    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
-    if len(seeds) > 1:
-        init = jax.jit(jax.vmap(trainer.init))
-        chunk = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0)
-    else:
-        init = jax.jit(trainer.init)
-        chunk = jax.jit(trainer.chunk, donate_argnums=0)
-        keys = keys[0]
+    init, chunk, keys, mesh = build(trainer, seeds, config.devices)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(cfg_path, config.to_json())
     log(f"{config.algo} on {config.scene}: {config.num_envs} envs x {len(seeds)} seed(s), "
         f"{config.image_height}x{config.image_width} images, {config.total_steps:,} env steps, "
-        f"backend {backend} ({jax.devices()[0].device_kind})")
+        f"backend {backend} ({mesh.devices.size} x {jax.devices()[0].device_kind})")
     t0 = time.perf_counter()
     state = init(keys)
     checkpointer = Checkpointer(ckpt_dir)

@@ -23,6 +23,7 @@ dimensions. The host (eirm_jax.train) only logs, evaluates and checkpoints betwe
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Optional
 
 import jax
@@ -104,6 +105,13 @@ class Trainer:
         self.k_conf = float(im.k_conf(c.eta))
         self.n_real = c.batch_size if not c.model_based else max(1, round(c.batch_size * c.real_ratio))
         self.n_virtual = c.batch_size - self.n_real
+        # replay is sampled in env groups (see eirm_jax.replay): every sampled batch size must
+        # split evenly over them, and a device count must divide their number
+        sizes = [self.num_envs, self.n_real]
+        if c.model_based:
+            sizes += [c.rollout_batch, c.ensemble_size * c.model_batch_size]
+            sizes += [self.n_virtual] if self.n_virtual else []
+        self.groups = math.gcd(*sizes)
 
     # ------------------------------------------------------------------ init
     def init(self, rng: jax.Array) -> TrainState:
@@ -118,7 +126,8 @@ class Trainer:
         model = virtual = None
         if self.model is not None:
             model = self.model.init_train_state(k_model)
-            virtual = VirtualBuffer.create(c.virtual_buffer_size, self.state_size, ACTION_SIZE)
+            virtual = VirtualBuffer.create(c.virtual_buffer_size, self.groups, self.state_size,
+                                           ACTION_SIZE)
         return TrainState(
             params=params, critic_opt=self.critic_tx.init(critic_params),
             actor_opt=self.actor_tx.init(params.actor), alpha_opt=self.alpha_tx.init(params.log_alpha),
@@ -194,8 +203,7 @@ class Trainer:
     def _model_batch(self, ts: TrainState, rng) -> WorldModelBatch:
         m = self.model.config
         n, b = m.ensemble_size, m.batch_size
-        row, env, mask = ts.real.sample_index(rng, n * b)
-        t = ts.real.gather(row, env, mask)
+        t = ts.real.sample(rng, n * b, self.groups)  # bootstrap: with replacement, per member
         z = jax.lax.stop_gradient(self.nets.encoder.apply(ts.params.encoder, t.image))
         target = t.next_state if m.target == "noisy" else t.next_true_state
         batch = WorldModelBatch(state=t.state, latent=z, action=t.action,
@@ -218,8 +226,9 @@ class Trainer:
         c = self.config
         cfg = self.base_env.config
         k_idx, k_roll = jax.random.split(rng)
-        row, env, mask = ts.real.sample_index(k_idx, c.rollout_batch)
-        t = ts.real.gather(row, env, mask)
+        g = self.groups
+        row, env, mask = ts.real.sample_index(k_idx, g, c.rollout_batch // g)  # (G, R / G)
+        t = ts.real.gather_grouped(g, row, env, mask)  # flat (R, ...)
         z = jax.lax.stop_gradient(self.nets.encoder.apply(ts.params.encoder, t.image))
         offset = t.state - t.true_state  # the source episode's noise (model_target="true")
         mparams = ts.model.params
@@ -256,17 +265,23 @@ class Trainer:
         _, traj = jax.lax.scan(step, (t.state, t.true_state, t.mask),
                                jax.random.split(k_roll, c.rollout_horizon))
         h = c.rollout_horizon
-        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
-        src_time = ts.real.time[row]
-        usable = flat.pop("alive") > 0
+        per = c.rollout_batch // g
+
+        def grouped(x):  # (h, R, ...) -> (G, h * R / G, ...)
+            x = x.reshape((h, g, per) + x.shape[2:])
+            return jnp.moveaxis(x, 1, 0).reshape((g, h * per) + x.shape[3:])
+
+        traj = jax.tree.map(grouped, traj)
+        usable = traj.pop("alive") > 0
+        tile = lambda x: jnp.tile(x, (1, h))  # noqa: E731  (G, R / G) -> (G, h * R / G)
         # a step after a predicted termination, or from an invalid source, is never sampled
-        time = jnp.where(usable, jnp.tile(src_time, h), -(2 ** 30))
-        return ts.virtual.add(row=jnp.tile(row, h), env=jnp.tile(env, h), time=time, **flat)
+        time = jnp.where(usable, tile(ts.real.time[row]), -(2 ** 30))
+        return ts.virtual.add(row=tile(row), env=tile(env), time=time, **traj)
 
     # ------------------------------------------------------------------ actor-critic
     def _sample_batch(self, ts: TrainState, rng) -> Transitions:
         k_real, k_virt = jax.random.split(rng)
-        real = ts.real.sample(k_real, self.n_real)
+        real = ts.real.sample(k_real, self.n_real, self.groups)
         if self.n_virtual == 0:
             return real
         virtual = ts.virtual.sample(k_virt, self.n_virtual, ts.real, ts.iteration)
@@ -415,6 +430,32 @@ class Trainer:
         metrics.update(learn_metrics)
         metrics.update(beta=ts.beta, learning=learning.astype(jnp.float32))
         return ts.replace(iteration=ts.iteration + 1), metrics
+
+    def partition_specs(self, state_shapes, seed_axis: bool = False):
+        """Where each leaf of a `TrainState` lives on a ("data",) mesh: environments, the real
+        buffer's env axis and the virtual buffer's group axis are split; parameters, optimiser
+        states, beta, RNG and counters are replicated (gradients are averaged by the compiler)."""
+        from jax.sharding import PartitionSpec as P
+
+        real_fields = {"frames", "state", "true_state", "episode_step", "action", "reward", "cost",
+                       "collision", "terminal", "valid"}
+
+        def spec(path, leaf):
+            names = [getattr(k, "name", getattr(k, "key", None)) for k in path]
+            lead = (None,) if seed_axis else ()
+            if names[0] in ("env", "episode_return"):
+                axis = 0
+            elif names[0] == "real" and names[1] in real_fields:
+                axis = 1
+            elif names[0] == "virtual" and names[1] not in ("cursor", "count"):
+                axis = 0
+            else:
+                return P()
+            parts = [None] * (leaf.ndim - len(lead))
+            parts[axis] = "data"
+            return P(*lead, *parts)
+
+        return jax.tree_util.tree_map_with_path(spec, state_shapes)
 
     def chunk(self, ts: TrainState):
         """`iterations_per_chunk` iterations in one `lax.scan`; per-iteration metrics stacked."""

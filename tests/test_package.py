@@ -47,3 +47,13 @@ def test_generated_xml_is_committed():
     spec.loader.exec_module(gen)
     for name, build in gen.SCENES.items():
         assert (REPO / "xml" / f"{name}.xml").read_text() == build().xml(), name
+
+
+def test_readme_monitor_example_runs():
+    text = (REPO / "README.md").read_text()
+    block = text.split("## The integrity monitor as a library")[1].split("```python")[1]
+    code = block.split("```")[0]
+    out = subprocess.run([sys.executable, "-c", code], cwd=str(REPO), capture_output=True,
+                         text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("(64,)")

@@ -57,24 +57,45 @@ def test_stacks_match_the_env():
 
 def test_sampling_stays_in_the_window():
     buf, _ = _simulate(np.random.default_rng(1), 17)
-    row, env, mask = buf.sample_index(jax.random.PRNGKey(0), 2000)
+    row, env, mask = buf.sample_index(jax.random.PRNGKey(0), 1, 2000)
     age = (int(buf.cursor) - 1 - np.asarray(row)) % T
     assert age.min() >= 1 and age.max() <= int(buf.max_age())
     assert set(np.unique(np.asarray(env))) == set(range(E))
     empty = RealBuffer.create(T, E, H, W, S, A)
-    assert float(empty.sample_index(jax.random.PRNGKey(0), 8)[2].sum()) == 0
+    assert float(empty.sample_index(jax.random.PRNGKey(0), 1, 8)[2].sum()) == 0
+
+
+def test_grouped_sampling_draws_each_group_from_its_envs():
+    """With G groups, sample (g, j) reads env g * E / G + env_local, the plain gather's result."""
+    buf, _ = _simulate(np.random.default_rng(3), 15)
+    buf6 = RealBuffer.create(T, 6, H, W, S, A)  # 6 envs in 3 groups of 2
+    for t in range(15):
+        buf6 = buf6.add(time=t, frame=jnp.zeros((6, H, W, 3), jnp.uint8),
+                        state=jnp.tile(jnp.arange(6.0)[:, None], (1, S)) + 100 * t,
+                        true_state=jnp.zeros((6, S)), episode_step=jnp.full(6, t, jnp.int32),
+                        action=jnp.zeros((6, A)), reward=jnp.zeros(6), cost=jnp.zeros(6),
+                        collision=jnp.zeros(6), terminal=jnp.zeros(6), valid=jnp.ones(6))
+    row, env, mask = buf6.sample_index(jax.random.PRNGKey(0), 3, 40)
+    tr = buf6.gather_grouped(3, row, env, mask)
+    global_env = (np.arange(3)[:, None] * 2 + np.asarray(env)).reshape(-1)
+    ref = buf6.gather(row.reshape(-1), jnp.asarray(global_env), mask.reshape(-1))
+    np.testing.assert_array_equal(np.asarray(tr.state), np.asarray(ref.state))
+    np.testing.assert_array_equal(np.asarray(tr.next_state), np.asarray(ref.next_state))
+    got_env = np.asarray(tr.state)[:, 0] % 100
+    assert set(got_env[:40]) <= {0, 1} and set(got_env[40:80]) <= {2, 3}
 
 
 def test_virtual_buffer_masks_overwritten_sources():
     buf, _ = _simulate(np.random.default_rng(2), 12)
-    vb = VirtualBuffer.create(6, S, A)
+    vb = VirtualBuffer.create(6, 1, S, A)
     now = 11
-    rows = jnp.array([(now - 2) % T, (now - 9) % T])  # ages 2 (fresh) and 9 (too old)
-    vb = vb.add(row=rows, env=jnp.array([0, 1]), time=jnp.array([now - 2, now - 9]),
-                state=jnp.zeros((2, S)), true_state=jnp.zeros((2, S)), action=jnp.zeros((2, A)),
-                reward=jnp.array([1.0, 2.0]), cost=jnp.zeros(2), collision=jnp.zeros(2),
-                next_state=jnp.zeros((2, S)), next_true_state=jnp.zeros((2, S)),
-                terminal=jnp.zeros(2))
+    rows = jnp.array([[(now - 2) % T, (now - 9) % T]])  # ages 2 (fresh) and 9 (too old)
+    g = lambda x: x[None]  # noqa: E731  one group
+    vb = vb.add(row=rows, env=jnp.array([[0, 1]]), time=jnp.array([[now - 2, now - 9]]),
+                state=g(jnp.zeros((2, S))), true_state=g(jnp.zeros((2, S))),
+                action=g(jnp.zeros((2, A))), reward=g(jnp.array([1.0, 2.0])), cost=g(jnp.zeros(2)),
+                collision=g(jnp.zeros(2)), next_state=g(jnp.zeros((2, S))),
+                next_true_state=g(jnp.zeros((2, S))), terminal=g(jnp.zeros(2)))
     tr = vb.sample(jax.random.PRNGKey(0), 400, buf, now)
     reward, mask = np.asarray(tr.reward), np.asarray(tr.mask)
     assert set(np.unique(reward)) == {1.0, 2.0}  # only the two written entries are drawn

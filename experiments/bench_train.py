@@ -1,0 +1,105 @@
+"""Training throughput: env steps/s and gradient updates/s of one jitted chunk, per algorithm and
+number of environments, plus the per-step latency of acting (policy + monitor + shield) at batch 1.
+
+    python experiments/bench_train.py --algos eirm,sac --num-envs 16,64,256 [--json out.json]
+
+Paper-scale settings (128 x 160 images, Table II-III networks and batch sizes) with one
+actor-critic update per env step (updates_per_iteration = num_envs). Learning runs from the first
+iteration (warmup 0) so every timed iteration does its full work. Compile time is reported apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from eirm_jax.config import TrainConfig, resolve  # noqa: E402
+from eirm_jax.trainer import Trainer  # noqa: E402
+
+
+def bench(algo, num_envs, iterations, chunks, height, width, scene, utd):
+    cfg, _ = resolve(TrainConfig(
+        scene=scene, algo=algo, noise="high", num_envs=num_envs, image_height=height,
+        image_width=width, iterations_per_chunk=iterations,
+        updates_per_iteration=max(1, int(round(num_envs * utd))), warmup_steps=0,
+        total_steps=iterations * num_envs * chunks, out="/tmp/bench_train"), jax.default_backend())
+    trainer = Trainer(cfg)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    t_init = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+    t_compile = time.perf_counter() - t0
+    state, _ = chunk(state)  # warm-up
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(chunks):
+        t0 = time.perf_counter()
+        state, m = chunk(state)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    t = statistics.median(times)
+    loss = float(np.asarray(m["loss/critic"]).mean())
+    row = dict(algo=algo, num_envs=num_envs, height=height, width=width,
+               updates_per_iteration=cfg.updates_per_iteration, iterations=iterations,
+               chunk_seconds=t, env_steps_per_s=iterations * num_envs / t,
+               updates_per_s=iterations * cfg.updates_per_iteration / t,
+               compile_chunk_s=t_compile, init_s=t_init, critic_loss_finite=bool(np.isfinite(loss)),
+               device=jax.devices()[0].device_kind)
+    # acting latency at batch 1: encoder, policy, monitor, shield (as deployed)
+    obs = jax.tree.map(lambda x: x[:1], state.env.obs)
+    mp = state.model.params if state.model is not None else None
+    act = jax.jit(lambda p, m, o, k: trainer.act(p, m, o, k, deterministic=True)[0])
+    jax.block_until_ready(act(state.params, mp, obs, jax.random.PRNGKey(0)))
+    lat = []
+    for i in range(200):
+        t0 = time.perf_counter()
+        jax.block_until_ready(act(state.params, mp, obs, jax.random.PRNGKey(i)))
+        lat.append(time.perf_counter() - t0)
+    row["act_latency_ms"] = 1e3 * statistics.median(lat)
+    row["ct_per_episode_s"] = 200 * statistics.median(lat)
+    return row
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--algos", default="eirm,sac")
+    p.add_argument("--num-envs", default="16,64,256")
+    p.add_argument("--iterations", type=int, default=10)
+    p.add_argument("--chunks", type=int, default=3)
+    p.add_argument("--height", type=int, default=128)
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--scene", default="office")
+    p.add_argument("--utd", type=float, default=1.0, help="updates per env step")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    rows = []
+    for algo in args.algos.split(","):
+        for n in [int(x) for x in args.num_envs.split(",")]:
+            row = bench(algo, n, args.iterations, args.chunks, args.height, args.width,
+                        args.scene, args.utd)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(rows, f, indent=1)
+    print("\n| algo | envs | updates/iter | env steps/s | updates/s | compile (s) | act latency |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['algo']} | {r['num_envs']} | {r['updates_per_iteration']} | "
+              f"{r['env_steps_per_s']:,.0f} | {r['updates_per_s']:,.0f} | "
+              f"{r['compile_chunk_s']:.0f} | {r['act_latency_ms']:.2f} ms |")
+    print(f"device: {rows[0]['device']}")
+
+
+if __name__ == "__main__":
+    main()
