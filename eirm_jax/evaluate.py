@@ -23,10 +23,11 @@ import envs
 
 def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
                    noise: Optional[str] = None, random_policy: bool = False):
-    """`random_policy=True` plays uniformly random actions instead (the baseline of tests)."""
+    """`random_policy=True` plays uniformly random actions instead (the baseline of tests); it
+    needs no camera, so its env does not render."""
     c = trainer.config
     env = envs.make(scene or c.scene, image_height=c.image_height, image_width=c.image_width,
-                    noise=noise or c.noise)
+                    noise=noise or c.noise, render=not random_policy)
     steps = env.config.max_steps
 
     def evaluate(params, model_params, rng):

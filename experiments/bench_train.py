@@ -70,6 +70,36 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd):
     return row
 
 
+def sharding_overhead(algo, num_envs, iterations, chunks, height, width, scene):
+    """Issue 5: the same chunk jitted plainly and through eirm_jax.train.build(devices=1), timed
+    alternately in one process; ratio > 1 means the sharded path is slower."""
+    from eirm_jax.train import build
+
+    cfg, _ = resolve(TrainConfig(
+        scene=scene, algo=algo, noise="high", num_envs=num_envs, image_height=height,
+        image_width=width, iterations_per_chunk=iterations, warmup_steps=0,
+        total_steps=iterations * num_envs, out="/tmp/bench_train"), jax.default_backend())
+    trainer = Trainer(cfg)
+    plain_init = jax.jit(trainer.init)
+    plain_chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    init, chunk, keys, _ = build(trainer, (0,), 1)
+    states = {"plain": plain_init(jax.random.PRNGKey(0)), "sharded": init(keys)}
+    fns = {"plain": plain_chunk, "sharded": chunk}
+    for k in fns:  # compile and warm up
+        states[k], _ = fns[k](states[k])
+        jax.block_until_ready(states[k])
+    times = {"plain": [], "sharded": []}
+    for _ in range(chunks):
+        for k in fns:
+            t0 = time.perf_counter()
+            states[k], _ = fns[k](states[k])
+            jax.block_until_ready(states[k])
+            times[k].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return dict(algo=algo, num_envs=num_envs, plain_s=med["plain"], sharded_1dev_s=med["sharded"],
+                ratio=med["sharded"] / med["plain"], device=jax.devices()[0].device_kind)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--algos", default="eirm,sac")
@@ -81,7 +111,17 @@ def main(argv=None):
     p.add_argument("--scene", default="office")
     p.add_argument("--utd", type=float, default=1.0, help="updates per env step")
     p.add_argument("--json", default=None)
+    p.add_argument("--sharding-check", action="store_true",
+                   help="only compare --devices 1 against the unsharded path (first algo/envs)")
     args = p.parse_args(argv)
+    if args.sharding_check:
+        row = sharding_overhead(args.algos.split(",")[0], int(args.num_envs.split(",")[0]),
+                                args.iterations, args.chunks, args.height, args.width, args.scene)
+        print(json.dumps(row))
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(row, f, indent=1)
+        return
     rows = []
     for algo in args.algos.split(","):
         for n in [int(x) for x in args.num_envs.split(",")]:

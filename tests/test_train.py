@@ -74,8 +74,7 @@ def test_learning_beats_random_policy(learned):
     cfg, _ = resolve(TrainConfig(algo="sac", total_steps=STEPS, **CONFIG), "cpu")
     trainer = Trainer(cfg)
     evaluate, _ = make_evaluator(trainer, 64, random_policy=True)
-    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    random_sr = summarize(evaluate(ts.params, None, jax.random.PRNGKey(1))[0])["success_rate"]
+    random_sr = summarize(evaluate(None, None, jax.random.PRNGKey(1))[0])["success_rate"]
     for algo in ("sac", "eirm"):
         final = learned[algo]["final_eval"][0]
         assert final["success_rate"] >= random_sr + 0.3, (algo, final, random_sr)
