@@ -20,10 +20,16 @@ def soft_td_target(reward, terminal, next_q_min, next_log_prob, alpha, gamma):
     return reward + gamma * (1.0 - terminal) * (next_q_min - alpha * next_log_prob)
 
 
-def cost_td_target(risk, terminal, next_cost_q, gamma):
+def cost_td_target(risk, terminal, next_cost_q, gamma, failure=0.0):
     """Target of the cost critic on the per-step risk (the constraint of eq. 26 in its per-step,
-    discounted form): y_c = EIRM(s, a) + gamma_c (1 - d) Q_c'(s', a')."""
-    return risk + gamma * (1.0 - terminal) * next_cost_q
+    discounted form): y_c = EIRM(s, a) + gamma_c (1 - d) Q_c'(s', a') + gamma_c f / (1 - gamma_c).
+
+    A collision (`failure` f = 1) ends the episode in an absorbing unsafe state whose risk is 1
+    for ever after; without that term a risk floor (the PL term under high noise never drops to
+    zero) would make crashing the cheapest way to stop paying risk. A success ends in a safe
+    absorbing state (no further risk)."""
+    return (risk + gamma * (1.0 - terminal) * next_cost_q
+            + gamma * failure / (1.0 - gamma))
 
 
 def critic_loss(q, target, mask):

@@ -314,7 +314,8 @@ class Trainer:
             loss = losses.critic_loss(q, y, batch.mask)
             risk, _ = self.risk(mparams, batch.state, jax.lax.stop_gradient(z), batch.action,
                                 batch.cost)
-            y_c = losses.cost_td_target(risk, batch.terminal, qc_next, c.cost_gamma)
+            y_c = losses.cost_td_target(risk, batch.terminal, qc_next, c.cost_gamma,
+                                        failure=batch.collision * batch.terminal)
             qc = nets.cost_critic.apply(cost_critic, f, batch.action)
             c_loss = losses.cost_critic_loss(qc, y_c, batch.mask) if c.constrained else 0.0
             return loss + c_loss, (z, q, loss, c_loss, risk)

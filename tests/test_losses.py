@@ -19,6 +19,14 @@ def test_cost_td_target():
     y = losses.cost_td_target(jnp.array([0.3, 0.3]), jnp.array([0.0, 1.0]), jnp.array([2.0, 2.0]),
                               0.5)
     np.testing.assert_allclose(y, [1.3, 0.3])
+    # a collision is an absorbing unsafe state: risk 1 for ever, 0.5 * 1 / (1 - 0.5) = 1 more
+    y = losses.cost_td_target(jnp.array([0.3, 0.3]), jnp.array([1.0, 1.0]), jnp.array([2.0, 2.0]),
+                              0.5, failure=jnp.array([1.0, 0.0]))
+    np.testing.assert_allclose(y, [1.3, 0.3])
+    # so crashing never costs less than surviving at the worst per-step risk
+    gamma = 0.99
+    crash = float(losses.cost_td_target(0.0, 1.0, 0.0, gamma, failure=1.0))
+    assert crash == pytest.approx(gamma / (1 - gamma))
 
 
 def test_critic_loss_masks_and_sums_twins():
