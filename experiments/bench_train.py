@@ -26,7 +26,7 @@ from eirm_jax.config import TrainConfig, resolve  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
-def bench(algo, num_envs, iterations, chunks, height, width, scene, utd):
+def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None):
     cfg, _ = resolve(TrainConfig(
         scene=scene, algo=algo, noise="high", num_envs=num_envs, image_height=height,
         image_width=width, iterations_per_chunk=iterations,
@@ -34,10 +34,17 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd):
         total_steps=iterations * num_envs * chunks, out="/tmp/bench_train"), jax.default_backend())
     trainer = Trainer(cfg)
     t0 = time.perf_counter()
-    state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    if devices:  # sharded over a ("data",) mesh of that many devices (eirm_jax.train.build)
+        from eirm_jax.train import build
+
+        init, chunk_fn, keys, _ = build(trainer, (0,), devices)
+        state = jax.block_until_ready(init(keys))
+    else:
+        chunk_fn = jax.jit(trainer.chunk, donate_argnums=0)
+        state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
     t_init = time.perf_counter() - t0
     t0 = time.perf_counter()
-    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+    chunk = chunk_fn.lower(state).compile()
     t_compile = time.perf_counter() - t0
     state, _ = chunk(state)  # warm-up
     jax.block_until_ready(state)
@@ -54,6 +61,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd):
                chunk_seconds=t, env_steps_per_s=iterations * num_envs / t,
                updates_per_s=iterations * cfg.updates_per_iteration / t,
                compile_chunk_s=t_compile, init_s=t_init, critic_loss_finite=bool(np.isfinite(loss)),
+               devices=devices or 1,
                device=jax.devices()[0].device_kind)
     # acting latency at batch 1: encoder, policy, monitor, shield (as deployed)
     obs = jax.tree.map(lambda x: x[:1], state.env.obs)
@@ -111,6 +119,8 @@ def main(argv=None):
     p.add_argument("--scene", default="office")
     p.add_argument("--utd", type=float, default=1.0, help="updates per env step")
     p.add_argument("--json", default=None)
+    p.add_argument("--devices", type=int, default=None,
+                   help="shard over this many devices (multi-GPU scaling); default: unsharded")
     p.add_argument("--sharding-check", action="store_true",
                    help="only compare --devices 1 against the unsharded path (first algo/envs)")
     args = p.parse_args(argv)
@@ -126,7 +136,7 @@ def main(argv=None):
     for algo in args.algos.split(","):
         for n in [int(x) for x in args.num_envs.split(",")]:
             row = bench(algo, n, args.iterations, args.chunks, args.height, args.width,
-                        args.scene, args.utd)
+                        args.scene, args.utd, args.devices)
             rows.append(row)
             print(json.dumps(row), flush=True)
             if args.json:
