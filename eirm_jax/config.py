@@ -22,11 +22,15 @@ MODEL_BASED = ("mbpo", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
 CONSTRAINED = ("sac_lag", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
 EIRM_FAMILY = ("eirm", "eirm_wo_nu", "eirm_wo_eu")
 
-# What a run shrinks to without a GPU (only fields the user left unset).
-CPU_PRESET = dict(image_height=32, image_width=40, num_envs=4, total_steps=4000,
-                  iterations_per_chunk=25)
+# What a run shrinks to without a GPU (only fields the user left unset). XLA's CPU convolutions
+# make a paper-size update take about 0.4 s on two cores, so the CPU preset is smaller in every
+# direction: a few minutes end to end instead of hours.
+CPU_PRESET = dict(image_height=16, image_width=20, num_envs=4, total_steps=3000,
+                  iterations_per_chunk=25, updates_per_iteration=2, channels=(16, 32, 32),
+                  latent_size=64, hidden_sizes=(256, 128), model_hidden=(128, 128))
 GPU_PRESET = dict(image_height=128, image_width=160, num_envs=16, total_steps=100_000,
-                  iterations_per_chunk=100)
+                  iterations_per_chunk=100, channels=(32, 64, 128), latent_size=256,
+                  hidden_sizes=(512, 256), model_hidden=(200, 200, 200))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +72,8 @@ class TrainConfig:
     iterations_per_chunk: Optional[int] = None
     """Iterations (one vectorised env step plus its updates each) per jitted, scanned chunk."""
     updates_per_iteration: Optional[int] = None
-    """Actor-critic gradient updates per iteration; default num_envs (one per env step)."""
+    """Actor-critic gradient updates per iteration; default num_envs on a GPU (one per env step),
+    2 on CPU."""
     model_updates_per_iteration: int = 1
     """World-model gradient steps per iteration (model-based algorithms)."""
     warmup_steps: int = 1000
@@ -111,16 +116,17 @@ class TrainConfig:
     """Initial SAC temperature."""
     ensemble_size: int = 5
     """World-model members N."""
-    model_hidden: tuple[int, ...] = (200, 200, 200)
-    """World-model member widths."""
+    model_hidden: Optional[tuple[int, ...]] = None
+    """World-model member widths; default 200-200-200 on a GPU, 128-128 on CPU."""
     model_target: str = "noisy"
     """World-model target: "noisy" next state (default) or "true" next state (eq. 17 as printed)."""
-    latent_size: int = 256
-    """Visual latent z size (the encoder's output)."""
-    hidden_sizes: tuple[int, ...] = (512, 256)
-    """Actor and critic FC layers (Table II)."""
-    channels: tuple[int, ...] = (32, 64, 128)
-    """Encoder conv filters, 5x5 stride 2 padding 2 (Table II)."""
+    latent_size: Optional[int] = None
+    """Visual latent z size (the encoder's output); default 256 on a GPU, 64 on CPU."""
+    hidden_sizes: Optional[tuple[int, ...]] = None
+    """Actor and critic FC layers; default [512, 256] on a GPU (Table II), [256, 128] on CPU."""
+    channels: Optional[tuple[int, ...]] = None
+    """Encoder conv filters, 5x5 stride 2 padding 2; default [32, 64, 128] on a GPU (Table II),
+    [16, 32, 32] on CPU."""
 
     # ---------------------------------------------------------------- EIRM (eq. 19-29)
     lam: float = 0.2
@@ -250,7 +256,7 @@ def validate(c: TrainConfig) -> None:
               "(eirm, eirm_wo_nu, eirm_wo_eu, smbpo)")
     for f in ("model_hidden", "hidden_sizes", "channels"):
         v = getattr(c, f)
-        if not v or any((not isinstance(x, int)) or x <= 0 for x in v):
+        if v is not None and (not v or any((not isinstance(x, int)) or x <= 0 for x in v)):
             _fail(f, v, "a non-empty tuple of positive integers")
 
 
@@ -265,7 +271,7 @@ def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:
         notes.append("no GPU found: using the CPU preset "
                      + ", ".join(f"{k}={v}" for k, v in fills.items())
                      + " (set these flags to override; the paper's scale needs a GPU)")
-    if c.updates_per_iteration is None:
+    if c.updates_per_iteration is None and "updates_per_iteration" not in fills:
         fills["updates_per_iteration"] = fills.get("num_envs", c.num_envs)
     if c.alert_limit is None:
         fills["alert_limit"] = envs.scene_spec(c.scene).alert_limit

@@ -69,8 +69,13 @@ class Trainer:
     """Everything static about one training run; all state lives in `TrainState`."""
 
     def __init__(self, config: TrainConfig):
-        if config.num_envs is None or config.image_height is None:
-            raise ValueError("Trainer needs a resolved config (eirm_jax.config.resolve)")
+        unresolved = [f for f in ("num_envs", "image_height", "image_width", "total_steps",
+                                  "updates_per_iteration", "iterations_per_chunk", "channels",
+                                  "latent_size", "hidden_sizes", "model_hidden", "alert_limit",
+                                  "shield") if getattr(config, f) is None]
+        if unresolved:
+            raise ValueError(f"Trainer needs a resolved config (eirm_jax.config.resolve); "
+                             f"unset: {unresolved}")
         self.config = c = config
         self.env = envs.AutoReset(envs.make(
             c.scene, image_height=c.image_height, image_width=c.image_width, noise=c.noise))
