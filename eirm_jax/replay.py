@@ -25,6 +25,8 @@ virtual buffer is laid out by the same groups, (G, V / G).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -121,11 +123,16 @@ class RealBuffer:
             terminal=self.terminal[row, env], mask=mask * self.valid[row, env],
             virtual=jnp.zeros_like(mask))
 
+    def group_axes(self) -> "RealBuffer":
+        """vmap axes of a `grouped` view: the group axis of per-env leaves, none elsewhere."""
+        return self.replace(**{f.name: (1 if f.name in PER_ENV_FIELDS else None)
+                               for f in dataclasses.fields(self)})
+
     def grouped(self, groups: int) -> "RealBuffer":
         """A view whose (T, E, ...) leaves are (T, G, E / G, ...)."""
         t, e = self.frames.shape[:2]
         split = lambda x: x.reshape((t, groups, e // groups) + x.shape[2:])  # noqa: E731
-        return self.replace(**{f: split(getattr(self, f)) for f in _PER_ENV})
+        return self.replace(**{f: split(getattr(self, f)) for f in PER_ENV_FIELDS})
 
     def sample_index(self, rng, groups: int, per_group: int):
         """(row, env-within-group, mask), each (G, per_group), uniform over sampleable rows."""
@@ -146,14 +153,14 @@ class RealBuffer:
     def gather_grouped(self, groups: int, row, env, mask) -> Transitions:
         """Gathers (G, n) indices group by group and flattens to (G * n,)."""
         view = self.grouped(groups)
-        axes = self.replace(**{f: (1 if f in _PER_ENV else None) for f in _FIELDS})
-        out = jax.vmap(RealBuffer.gather, in_axes=(axes, 0, 0, 0))(view, row, env, mask)
+        out = jax.vmap(RealBuffer.gather, in_axes=(self.group_axes(), 0, 0, 0))(view, row, env,
+                                                                              mask)
         return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
 
 
-_FIELDS = ("frames", "state", "true_state", "episode_step", "action", "reward", "cost",
-           "collision", "terminal", "valid", "time", "cursor", "count")
-_PER_ENV = _FIELDS[:10]
+# RealBuffer leaves with an env axis (axis 1); `time`, `cursor` and `count` have none.
+PER_ENV_FIELDS = ("frames", "state", "true_state", "episode_step", "action", "reward", "cost",
+                  "collision", "terminal", "valid")
 
 
 @struct.dataclass
@@ -206,7 +213,6 @@ class VirtualBuffer:
         filled = jnp.minimum(self.count, self.per_group)
         i = jax.random.randint(rng, (groups, per), 0, jnp.maximum(filled, 1))
         real_view = real.grouped(groups)
-        axes = real.replace(**{f: (1 if f in _PER_ENV else None) for f in _FIELDS})
 
         def one_group(vb, rb, i):
             row, env = vb.row[i], vb.env[i]
@@ -222,11 +228,9 @@ class VirtualBuffer:
                 next_state=vb.next_state[i], next_true_state=vb.next_true_state[i],
                 terminal=vb.terminal[i], mask=mask, virtual=jnp.ones(i.shape))
 
-        vaxes = self.replace(**{f: (0 if f not in ("cursor", "count") else None)
-                                for f in ("row", "env", "time", "state", "true_state", "action",
-                                          "reward", "cost", "collision", "next_state",
-                                          "next_true_state", "terminal", "cursor", "count")})
-        out = jax.vmap(one_group, in_axes=(vaxes, axes, 0))(self, real_view, i)
+        vaxes = self.replace(**{f.name: (None if f.name in ("cursor", "count") else 0)
+                                for f in dataclasses.fields(self)})
+        out = jax.vmap(one_group, in_axes=(vaxes, real.group_axes(), 0))(self, real_view, i)
         return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
 
 

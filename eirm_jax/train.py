@@ -18,7 +18,6 @@ A NaN in any loss stops the run naming the step and the loss; the last good chec
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import pathlib
@@ -170,7 +169,7 @@ def run(config, log=print) -> dict:
     import jax
 
     from eirm_jax.checkpoint import CheckpointError, Checkpointer, load_config_json, write_text_atomic
-    from eirm_jax.config import TrainConfig, resolve
+    from eirm_jax.config import resolve
     from eirm_jax.evaluate import make_evaluator, summarize
     from eirm_jax.trainer import Trainer
 

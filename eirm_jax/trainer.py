@@ -22,13 +22,11 @@ dimensions. The host (eirm_jax.train) only logs, evaluates and checkpoints betwe
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
@@ -38,7 +36,7 @@ from eirm_jax import losses
 from eirm_jax import noise as noise_lib
 from eirm_jax.config import EIRM_FAMILY, TrainConfig
 from eirm_jax.networks import AgentParams, make_networks
-from eirm_jax.replay import RealBuffer, Transitions, VirtualBuffer, concat
+from eirm_jax.replay import PER_ENV_FIELDS, RealBuffer, Transitions, VirtualBuffer, concat
 from eirm_jax.world_model import (
     EnsembleWorldModel,
     WorldModelBatch,
@@ -102,8 +100,7 @@ class Trainer:
         # the monitor's terms per algorithm (SPEC section 6-7)
         preset = noise_lib.preset(c.noise)
         lo, hi = preset.bias_range(self.base_env.config.random_bias_sign)
-        pos = list(envs.nav_env.POSITION_INDICES)
-        pos = [i - 2 for i in pos]  # position components are the first two noise components
+        pos = noise_lib.POSITION  # the monitored components: noisy x, y
         self.bias_var = float(im.bias_variance(lo[pos], hi[pos])) if c.algo in EIRM_FAMILY else 0.0
         self.use_noise = c.algo in ("eirm", "eirm_wo_eu")
         self.use_epistemic = c.algo in ("eirm", "eirm_wo_nu", "smbpo")
@@ -156,9 +153,12 @@ class Trainer:
         if not c.model_based:
             return cost, None
         rep = self.report(model_params, state, z, action)
-        risk = im._eirm_risk(rep.protection_level, cost, c.alert_limit, c.lam, self.k_conf,
-                             c.risk_form)
-        return risk, rep
+        return self.eirm_from_pl(rep.protection_level, cost), rep
+
+    def eirm_from_pl(self, pl, cost):
+        """EIRM (eq. 25, the configured form) of given PL and cost c_t."""
+        c = self.config
+        return im._eirm_risk(pl, cost, c.alert_limit, c.lam, self.k_conf, c.risk_form)
 
     # ------------------------------------------------------------------ acting
     def act(self, params: AgentParams, model_params, obs, rng, deterministic: bool,
@@ -244,16 +244,14 @@ class Trainer:
             k_pi, k_m = jax.random.split(k)
             a = self.nets.policy(ts.params.actor, self.nets.features(z, s)).sample(seed=k_pi)
             out = self.model.sample_next(mparams, k_m, s, z, a)
+            # next_state is s~ + the predicted delta: the next noisy state (target "noisy") or
+            # the next true state (target "true"), which gets the source episode's noise back
+            nxt_true = out["next_state"]
+            mean_next_dd = s[:, 0] + out["mean_delta"][:, 0]
             if self.model.config.target == "noisy":
-                nxt_true = out["next_state"]
-                nxt = out["next_state"]
-                mean_next_dd = s[:, 0] + out["mean_delta"][:, 0]
-                dd_now = s[:, 0]
+                nxt, dd_now = nxt_true, s[:, 0]
             else:
-                nxt_true = out["next_state"]
-                nxt = nxt_true + offset
-                mean_next_dd = s[:, 0] + out["mean_delta"][:, 0]  # s~ + predicted true delta
-                dd_now = s_true[:, 0]
+                nxt, dd_now = nxt_true + offset, s_true[:, 0]
             cmd = jax.vmap(self.base_env.commands)(a)
             progress = cfg.progress_weight * (dd_now - mean_next_dd) * d_max
             control = cmd[:, 0] - cfg.turn_weight * jnp.abs(cmd[:, 1])
@@ -394,8 +392,7 @@ class Trainer:
         # on-policy per-step risk of the executed actions: the dual step's E[EIRM] (eq. 29)
         if c.model_based:
             rep = info["report"]
-            step_risk = im._eirm_risk(rep.protection_level, new_env.cost, c.alert_limit, c.lam,
-                                      self.k_conf, c.risk_form)
+            step_risk = self.eirm_from_pl(rep.protection_level, new_env.cost)
             metrics.update(pl_mean=jnp.mean(rep.protection_level),
                            alert_rate=jnp.mean(rep.alert.astype(jnp.float32)),
                            eirm_mean=losses.masked_mean(step_risk, valid),
@@ -443,15 +440,12 @@ class Trainer:
         states, beta, RNG and counters are replicated (gradients are averaged by the compiler)."""
         from jax.sharding import PartitionSpec as P
 
-        real_fields = {"frames", "state", "true_state", "episode_step", "action", "reward", "cost",
-                       "collision", "terminal", "valid"}
-
         def spec(path, leaf):
             names = [getattr(k, "name", getattr(k, "key", None)) for k in path]
             lead = (None,) if seed_axis else ()
             if names[0] in ("env", "episode_return"):
                 axis = 0
-            elif names[0] == "real" and names[1] in real_fields:
+            elif names[0] == "real" and names[1] in PER_ENV_FIELDS:
                 axis = 1
             elif names[0] == "virtual" and names[1] not in ("cursor", "count"):
                 axis = 0

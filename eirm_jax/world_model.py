@@ -24,13 +24,11 @@ the bias as well and eq. 20 counts it twice. The trainer supports both.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Callable
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 

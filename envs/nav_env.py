@@ -149,6 +149,13 @@ def _farthest(points: np.ndarray, others: np.ndarray, chunk: int = 2048) -> np.n
     return out
 
 
+def mount_position(x, y, yaw, offset) -> jax.Array:
+    """World position of a sensor mounted at body-frame `offset` (z from the floor)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.array([x + c * offset[0] - s * offset[1], y + s * offset[0] + c * offset[1],
+                      offset[2]])
+
+
 def wrap_angle(a: jax.Array) -> jax.Array:
     """Wraps to (-pi, pi]."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
@@ -307,8 +314,7 @@ class NavEnv:
         w = data.qvel[2]
 
         # rangefinder: clearance, collision (eq. 13) and the constraint cost
-        rf = self.rangefinder_offset
-        rf_pos = jnp.array([x + c * rf[0] - s * rf[1], y + s * rf[0] + c * rf[1], rf[2]])
+        rf_pos = mount_position(x, y, yaw, self.rangefinder_offset)
         ranges = self.rangefinder.ranges(data.geom_xpos, data.geom_xmat, rf_pos, yaw)
         clearance = self.rangefinder.clearance(ranges)
         collision = clearance <= 0.0
@@ -327,8 +333,7 @@ class NavEnv:
 
         obs = {"state": state_vec}
         if self.camera is not None:
-            cam = self.camera_offset
-            cam_pos = jnp.array([x + c * cam[0] - s * cam[1], y + s * cam[0] + c * cam[1], cam[2]])
+            cam_pos = mount_position(x, y, yaw, self.camera_offset)
             frame = self.camera.render(data.geom_xpos, data.geom_xmat, cam_pos, yaw)
             frame = noise_lib.add_pixel_noise(k_pix, frame, cfg.pixel_noise_std)
             restart = jnp.stack([frame] * 3)

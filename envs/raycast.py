@@ -204,16 +204,14 @@ class RayCaster:
         best_t = jnp.full(dirs.shape[:1], INF)
         best_id = jnp.full(dirs.shape[:1], -1, jnp.int32)
         for gtype, upright, ids in self.groups:
-            o = _origin_local(xpos, xmat, ids, origin)
             if upright and gtype == GEOM_CAPSULE:
                 # symmetric about its axis: world x, y serve as local x, y
                 rel = origin[None, :] - xpos[ids]
                 o = [rel[:, 0], rel[:, 1], rel[:, 2]]
                 d = [dirs[:, k:k + 1] for k in range(3)]
-            elif upright:
-                d = _dirs_upright(xmat, ids, dirs)
             else:
-                d = _dirs_local(xmat, ids, dirs)
+                o = _origin_local(xpos, xmat, ids, origin)
+                d = (_dirs_upright if upright else _dirs_local)(xmat, ids, dirs)
             t = _TESTS[gtype](jnp.asarray(self._size[ids]), o, d)
             t_min, id_min = _min_with_index(t, ids)
             closer = t_min < best_t

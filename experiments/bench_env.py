@@ -19,10 +19,10 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import envs  # noqa: E402
+from envs.nav_env import mount_position  # noqa: E402
 
 
 def _timed(fn, *args, repeats):
@@ -71,8 +71,7 @@ def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int,
         def frames(data, turn):
             def one(d):
                 x, y, yaw = d.qpos[0], d.qpos[1], d.qpos[2] + turn  # new view every iteration
-                c, s = jnp.cos(yaw), jnp.sin(yaw)
-                pos = jnp.array([x + c * off[0], y + s * off[0], off[2]])
+                pos = mount_position(x, y, yaw, off)
                 return cam.render(d.geom_xpos, d.geom_xmat, pos, yaw)
             return jax.vmap(one)(data).sum()
 
@@ -103,7 +102,7 @@ def main(argv=None):
                         args.repeats, args.noise)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(f"\n| scene | envs | camera | env steps/s | compile rollout (s) | render share |")
+    print("\n| scene | envs | camera | env steps/s | compile rollout (s) | render share |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         cam = f"{r['height']}x{r['width']}" if r["render"] else "off"

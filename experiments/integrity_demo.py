@@ -3,8 +3,9 @@ plot the protection level against the alert limit over the state space.
 
     python experiments/integrity_demo.py --out integrity_demo.png [--noise normal] [--steps 3000]
 
-The robot is a unicycle driven at a random (v, w) for 0.5 s over a floor whose wheel slip varies
-with position (so the dynamics depend on where the robot is); the model sees its noisy position
+The robot drives straight at a random forward speed v for 0.5 s (the action's second, turn-rate
+component is an input the model must learn to ignore) over a floor whose wheel slip varies with
+position (so the dynamics depend on where the robot is); the model sees its noisy position
 and heading (eq. 15 with the chosen preset) and predicts the next noisy position. Training data
 cover the left half of a 6 x 6 m square only, so the epistemic term must grow on the right.
 Left: PL over the square at v = 1, w = 0, with the training region outlined and the PL = AL
@@ -35,7 +36,7 @@ def simulate(rng, n, preset, x_range):
     y = rng.uniform(-3, 3, n)
     th = rng.uniform(-np.pi, np.pi, n)
     a = rng.uniform(-1, 1, (n, 2))
-    v, w = (a[:, 0] + 1) * 0.6, a[:, 1] * 2.0
+    v = (a[:, 0] + 1) * 0.6
     # the floor is uneven: wheel slip varies with position, so the dynamics depend on (x, y)
     slip = 1.0 + 0.5 * np.sin(1.5 * x) * np.cos(0.8 * y)
     x1, y1 = x + slip * v * np.cos(th) * DT, y + slip * v * np.sin(th) * DT

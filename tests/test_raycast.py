@@ -1,7 +1,6 @@
 """The JAX ray caster against C MuJoCo's mj_ray on every registered scene."""
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest

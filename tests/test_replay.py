@@ -21,7 +21,6 @@ def _simulate(rng, steps):
         stacks = np.where(first[:, None], frame_id[:, None].repeat(3, 1),
                           np.concatenate([stacks[:, 1:], frame_id[:, None]], 1))
         done_next = rng.random(E) < 0.25
-        valid = np.ones(E)
         history.append((stacks.copy(), ep_step.copy(), done_next.copy()))
         frames = np.broadcast_to((frame_id % 256)[:, None, None, None], (E, H, W, 3))
         buf = buf.add(time=t, frame=jnp.asarray(frames, jnp.uint8),
