@@ -51,9 +51,13 @@ def _check(name: str, value, ok, allowed: str) -> None:
         raise ValueError(f"{name}={shown!r} is out of range; allowed: {allowed}")
 
 
-def _check_risk_form(risk_form: str) -> None:
+def _check_risk_args(risk_form: str, alert_limit, lam, k_conf) -> None:
+    """The arguments `eirm_risk` and `monitor` share."""
     if risk_form not in RISK_FORMS:
         raise ValueError(f"risk_form={risk_form!r} is unknown; allowed: {', '.join(RISK_FORMS)}")
+    _check("alert_limit", alert_limit, lambda v: v > 0, "> 0")
+    _check("lam", lam, lambda v: (v >= 0) & (v <= 1), "0 <= lam <= 1")
+    _check("k_conf", k_conf, lambda v: v > 0, "> 0")
 
 
 # --------------------------------------------------------------------------- eq. 20's pieces
@@ -176,12 +180,9 @@ def eirm_risk(pl, cost, alert_limit, lam=0.2, risk_form: str = "probability",
 
     pl, cost broadcast together; cost in [0, 1] is the predicted safety-cost probability c_t.
     """
-    _check_risk_form(risk_form)
-    _check("alert_limit", alert_limit, lambda v: v > 0, "> 0")
-    _check("lam", lam, lambda v: (v >= 0) & (v <= 1), "0 <= lam <= 1")
+    _check_risk_args(risk_form, alert_limit, lam, k_conf)
     _check("cost", cost, lambda v: (v >= 0) & (v <= 1), "0 <= cost <= 1")
     _check("pl", pl, lambda v: v >= 0, ">= 0")
-    _check("k_conf", k_conf, lambda v: v > 0, "> 0")
     try:
         jnp.broadcast_shapes(jnp.shape(pl), jnp.shape(cost))
     except ValueError:
@@ -256,11 +257,8 @@ def monitor(model: Any, params: Any, state, latent, action, *, bias_var, alert_l
       use_noise: False drops sigma_noise^2 (the "w/o NU" ablation).
       use_epistemic: False drops sigma_epist^2 (the "w/o EU" ablation).
     """
-    _check_risk_form(risk_form)
-    _check("alert_limit", alert_limit, lambda v: v > 0, "> 0")
-    _check("lam", lam, lambda v: (v >= 0) & (v <= 1), "0 <= lam <= 1")
+    _check_risk_args(risk_form, alert_limit, lam, k_conf)
     _check("bias_var", bias_var, lambda v: v >= 0, ">= 0")
-    _check("k_conf", k_conf, lambda v: v > 0, "> 0")
     model.check_inputs(state, latent, action)
     return _monitor(model, params, state, latent, action, bias_var, alert_limit, lam, k_conf,
                     risk_form, bool(use_noise), bool(use_epistemic))
