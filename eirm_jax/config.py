@@ -48,13 +48,13 @@ class TrainConfig:
     seeds: Optional[str] = None
     """Comma-separated seeds trained together as one vmapped program, e.g. "0,1,2"."""
     total_steps: Optional[int] = None
-    """Environment steps (all environments together); default 100k on a GPU, 4k on CPU."""
+    """Environment steps (all environments together); default 100k on a GPU, 3k on CPU."""
     num_envs: Optional[int] = None
     """Parallel environments; default 16 on a GPU, 4 on CPU."""
     image_height: Optional[int] = None
-    """Camera height H; default 128 on a GPU (paper), 32 on CPU."""
+    """Camera height H; default 128 on a GPU (paper), 16 on CPU."""
     image_width: Optional[int] = None
-    """Camera width W; default 160 on a GPU (paper), 40 on CPU."""
+    """Camera width W; default 160 on a GPU (paper), 20 on CPU."""
     eval_every: int = 0
     """Run a deterministic evaluation every this many env steps (0: only at the end)."""
     eval_episodes: int = 16
@@ -127,6 +127,9 @@ class TrainConfig:
     channels: Optional[tuple[int, ...]] = None
     """Encoder conv filters, 5x5 stride 2 padding 2; default [32, 64, 128] on a GPU (Table II),
     [16, 32, 32] on CPU."""
+    encoder_dtype: str = "float32"
+    """Compute dtype of the encoder's convolutions and projection: float32 or bfloat16
+    (parameters, gradients, optimiser states and everything after the layer norm stay float32)."""
 
     # ---------------------------------------------------------------- EIRM (eq. 19-29)
     lam: float = 0.2
@@ -208,6 +211,8 @@ def validate(c: TrainConfig) -> None:
         _fail("noise", c.noise, ", ".join(noise_lib.PRESET_NAMES))
     if c.risk_form not in RISK_FORMS:
         _fail("risk_form", c.risk_form, ", ".join(RISK_FORMS))
+    if c.encoder_dtype not in ("float32", "bfloat16"):
+        _fail("encoder_dtype", c.encoder_dtype, "float32, bfloat16")
     if c.model_target not in ("noisy", "true"):
         _fail("model_target", c.model_target, "noisy, true")
     if c.seeds is not None:

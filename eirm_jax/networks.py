@@ -32,18 +32,21 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 class Encoder(nn.Module):
     channels: tuple[int, ...]
     latent_size: int
+    dtype: jnp.dtype = jnp.float32  # compute dtype of the convs and the projection
+
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         """image: uint8 (..., 3, H, W, 3), three frames oldest first -> z (..., latent)."""
         lead = image.shape[:-4]
         f, h, w, c = image.shape[-4:]
-        x = image.reshape((-1, f, h, w, c)).astype(jnp.float32) / 255.0
+        x = image.reshape((-1, f, h, w, c)).astype(self.dtype) / 255.0
         x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, f * c))  # frames as channels
         for ch in self.channels:
-            x = nn.leaky_relu(nn.Conv(ch, (5, 5), strides=(2, 2), padding=2)(x))
+            x = nn.leaky_relu(nn.Conv(ch, (5, 5), strides=(2, 2), padding=2, dtype=self.dtype)(x))
         x = x.reshape((x.shape[0], -1))
-        z = nn.tanh(nn.LayerNorm()(nn.Dense(self.latent_size)(x)))
+        x = nn.Dense(self.latent_size, dtype=self.dtype)(x).astype(jnp.float32)
+        z = nn.tanh(nn.LayerNorm()(x))
         return z.reshape(lead + (self.latent_size,))
 
 
@@ -145,8 +148,8 @@ class Networks(struct.PyTreeNode):
 
 
 def make_networks(channels, latent_size, hidden_sizes, action_size=2,
-                  state_indices=(0, 1)) -> Networks:
-    return Networks(encoder=Encoder(tuple(channels), latent_size),
+                  state_indices=(0, 1), encoder_dtype="float32") -> Networks:
+    return Networks(encoder=Encoder(tuple(channels), latent_size, jnp.dtype(encoder_dtype)),
                     actor=Actor(tuple(hidden_sizes), action_size),
                     critic=TwinCritic(tuple(hidden_sizes)),
                     cost_critic=CostCritic(tuple(hidden_sizes)),

@@ -80,7 +80,8 @@ class Trainer:
         self.base_env = self.env.env
         self.num_envs = c.num_envs
         self.state_size = envs.STATE_SIZE
-        self.nets = make_networks(c.channels, c.latent_size, c.hidden_sizes, ACTION_SIZE)
+        self.nets = make_networks(c.channels, c.latent_size, c.hidden_sizes, ACTION_SIZE,
+                                  encoder_dtype=c.encoder_dtype)
         self.target_entropy = -float(ACTION_SIZE)
         self.critic_tx = optax.adam(c.critic_lr)
         self.actor_tx = optax.adam(c.actor_lr)

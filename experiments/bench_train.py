@@ -25,12 +25,14 @@ from eirm_jax.config import TrainConfig, resolve  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
-def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None):
+def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None,
+          encoder_dtype="float32"):
     cfg, _ = resolve(TrainConfig(
         scene=scene, algo=algo, noise="high", num_envs=num_envs, image_height=height,
         image_width=width, iterations_per_chunk=iterations,
         updates_per_iteration=max(1, int(round(num_envs * utd))), warmup_steps=0,
-        total_steps=iterations * num_envs * chunks, out="/tmp/bench_train"), jax.default_backend())
+        encoder_dtype=encoder_dtype, total_steps=iterations * num_envs * chunks,
+        out="/tmp/bench_train"), jax.default_backend())
     trainer = Trainer(cfg)
     t0 = time.perf_counter()
     if devices:  # sharded over a ("data",) mesh of that many devices (eirm_jax.train.build)
@@ -60,7 +62,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
                chunk_seconds=t, env_steps_per_s=iterations * num_envs / t,
                updates_per_s=iterations * cfg.updates_per_iteration / t,
                compile_chunk_s=t_compile, init_s=t_init, critic_loss_finite=bool(np.isfinite(loss)),
-               devices=devices or 1,
+               devices=devices or 1, encoder_dtype=encoder_dtype,
                device=jax.devices()[0].device_kind)
     # acting latency at batch 1: encoder, policy, monitor, shield (as deployed)
     obs = jax.tree.map(lambda x: x[:1], state.env.obs)
@@ -116,7 +118,9 @@ def main(argv=None):
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--scene", default="office")
-    p.add_argument("--utd", type=float, default=1.0, help="updates per env step")
+    p.add_argument("--utd", default="1", help="updates per env step (comma-separated list)")
+    p.add_argument("--encoder-dtype", default="float32",
+                   help="encoder compute dtype(s), comma-separated: float32, bfloat16")
     p.add_argument("--json", default=None)
     p.add_argument("--devices", type=int, default=None,
                    help="shard over this many devices (multi-GPU scaling); default: unsharded")
@@ -134,17 +138,21 @@ def main(argv=None):
     rows = []
     for algo in args.algos.split(","):
         for n in [int(x) for x in args.num_envs.split(",")]:
-            row = bench(algo, n, args.iterations, args.chunks, args.height, args.width,
-                        args.scene, args.utd, args.devices)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-            if args.json:
-                with open(args.json, "w") as f:
-                    json.dump(rows, f, indent=1)
-    print("\n| algo | envs | updates/iter | env steps/s | updates/s | compile (s) | act latency |")
-    print("|---|---|---|---|---|---|---|")
+            for dtype in args.encoder_dtype.split(","):
+                for utd in [float(u) for u in args.utd.split(",")]:
+                    row = bench(algo, n, args.iterations, args.chunks, args.height, args.width,
+                                args.scene, utd, args.devices, dtype)
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+                    if args.json:
+                        with open(args.json, "w") as f:
+                            json.dump(rows, f, indent=1)
+    print("\n| algo | envs | encoder | updates/iter | env steps/s | updates/s | compile (s) "
+          "| act latency |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['algo']} | {r['num_envs']} | {r['updates_per_iteration']} | "
+        print(f"| {r['algo']} | {r['num_envs']} | {r['encoder_dtype']} | "
+              f"{r['updates_per_iteration']} | "
               f"{r['env_steps_per_s']:,.0f} | {r['updates_per_s']:,.0f} | "
               f"{r['compile_chunk_s']:.0f} | {r['act_latency_ms']:.2f} ms |")
     print(f"device: {rows[0]['device']}")
