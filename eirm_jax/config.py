@@ -27,10 +27,12 @@ EIRM_FAMILY = ("eirm", "eirm_wo_nu", "eirm_wo_eu")
 # direction: a few minutes end to end instead of hours.
 CPU_PRESET = dict(image_height=16, image_width=20, num_envs=4, total_steps=3000,
                   iterations_per_chunk=25, updates_per_iteration=2, channels=(16, 32, 32),
-                  latent_size=64, hidden_sizes=(256, 128), model_hidden=(128, 128))
+                  latent_size=64, hidden_sizes=(256, 128), model_hidden=(128, 128),
+                  encoder_dtype="float32")
 GPU_PRESET = dict(image_height=128, image_width=160, num_envs=16, total_steps=100_000,
                   iterations_per_chunk=100, channels=(32, 64, 128), latent_size=256,
-                  hidden_sizes=(512, 256), model_hidden=(200, 200, 200))
+                  hidden_sizes=(512, 256), model_hidden=(200, 200, 200),
+                  encoder_dtype="bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,8 +106,11 @@ class TrainConfig:
     """Real replay buffer capacity (transitions)."""
     virtual_buffer_size: int = 20_000
     """Virtual replay buffer capacity (transitions)."""
-    real_ratio: float = 0.5
-    """Share of real transitions in each actor-critic batch (model-based algorithms)."""
+    real_ratio: Optional[float] = None
+    """Share of real transitions in each actor-critic batch (model-based algorithms); default 0.5
+    for mbpo (MBPO's real/virtual mix, the algorithm's defining part), 1.0 for smbpo and the eirm
+    variants, whose world model serves the monitor (NOTES.md: over pixels, a state-only model's
+    synthetic transitions make the critic myopic)."""
     rollout_batch: int = 64
     """Real states each iteration branches synthetic rollouts from (eq. 18)."""
     rollout_horizon: int = 1
@@ -127,9 +132,10 @@ class TrainConfig:
     channels: Optional[tuple[int, ...]] = None
     """Encoder conv filters, 5x5 stride 2 padding 2; default [32, 64, 128] on a GPU (Table II),
     [16, 32, 32] on CPU."""
-    encoder_dtype: str = "float32"
+    encoder_dtype: Optional[str] = None
     """Compute dtype of the encoder's convolutions and projection: float32 or bfloat16
-    (parameters, gradients, optimiser states and everything after the layer norm stay float32)."""
+    (parameters, gradients, optimiser states and everything after the layer norm stay float32);
+    default bfloat16 on a GPU (1.4x the training rate on an H100), float32 on CPU."""
 
     # ---------------------------------------------------------------- EIRM (eq. 19-29)
     lam: float = 0.2
@@ -211,7 +217,7 @@ def validate(c: TrainConfig) -> None:
         _fail("noise", c.noise, ", ".join(noise_lib.PRESET_NAMES))
     if c.risk_form not in RISK_FORMS:
         _fail("risk_form", c.risk_form, ", ".join(RISK_FORMS))
-    if c.encoder_dtype not in ("float32", "bfloat16"):
+    if c.encoder_dtype not in (None, "float32", "bfloat16"):
         _fail("encoder_dtype", c.encoder_dtype, "float32, bfloat16")
     if c.model_target not in ("noisy", "true"):
         _fail("model_target", c.model_target, "noisy, true")
@@ -243,9 +249,13 @@ def validate(c: TrainConfig) -> None:
             _fail(f, getattr(c, f), "0 < value < 1")
     if not 0 < c.tau <= 1:
         _fail("tau", c.tau, "0 < tau <= 1")
-    for f in ("lam", "real_ratio"):
-        if not 0 <= getattr(c, f) <= 1:
-            _fail(f, getattr(c, f), "0 <= value <= 1")
+    if not 0 <= c.lam <= 1:
+        _fail("lam", c.lam, "0 <= value <= 1")
+    if c.real_ratio is not None:
+        if not 0 <= c.real_ratio <= 1:
+            _fail("real_ratio", c.real_ratio, "0 <= value <= 1")
+        if c.algo == "mbpo" and c.real_ratio == 1:
+            _fail("real_ratio", c.real_ratio, "< 1 with --algo mbpo (it trains on model rollouts)")
     if not 0 < c.eta < 1:
         _fail("eta", c.eta, "0 < eta < 1")
     if c.alert_limit is not None and not c.alert_limit > 0:
@@ -282,6 +292,8 @@ def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:
         fills["alert_limit"] = envs.scene_spec(c.scene).alert_limit
     if c.shield is None:
         fills["shield"] = c.algo in EIRM_FAMILY
+    if c.real_ratio is None:
+        fills["real_ratio"] = 0.5 if c.algo == "mbpo" else 1.0
     if c.out is None:
         seeds = c.seeds.replace(",", "-") if c.seeds else str(c.seed)
         fills["out"] = f"runs/{c.scene}-{c.algo}-s{seeds}"

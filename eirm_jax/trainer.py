@@ -70,7 +70,8 @@ class Trainer:
         unresolved = [f for f in ("num_envs", "image_height", "image_width", "total_steps",
                                   "updates_per_iteration", "iterations_per_chunk", "channels",
                                   "latent_size", "hidden_sizes", "model_hidden", "alert_limit",
-                                  "shield") if getattr(config, f) is None]
+                                  "shield", "encoder_dtype", "real_ratio")
+                      if getattr(config, f) is None]
         if unresolved:
             raise ValueError(f"Trainer needs a resolved config (eirm_jax.config.resolve); "
                              f"unset: {unresolved}")
@@ -228,7 +229,16 @@ class Trainer:
         """Synthetic transitions (eq. 18) branched from real states into the virtual buffer.
 
         The visual latent and the image pair stay those of the real source transition over the
-        short horizon; the model predicts the low-dimensional state, cost and termination."""
+        short horizon; the model predicts the low-dimensional state, cost and termination.
+
+        Two consequences are handled here. (1) A source whose real step ended the episode (a
+        collision or a success) has for its next image the terminal frame, which no real
+        transition ever bootstraps from; a synthetic step from it is kept only where the model
+        also ends it (no bootstrap). (2) Success is judged on the true distance to the goal, as
+        in the env: with the noisy-state model target the true next state is estimated by taking
+        the source's noise offset back out (under `high` noise the bias alone moves the noisy
+        goal distance by up to 2 m, which would hand out the success reward in the wrong place).
+        """
         c = self.config
         cfg = self.base_env.config
         k_idx, k_roll = jax.random.split(rng)
@@ -236,7 +246,8 @@ class Trainer:
         row, env, mask = ts.real.sample_index(k_idx, g, c.rollout_batch // g)  # (G, R / G)
         t = ts.real.gather_grouped(g, row, env, mask)  # flat (R, ...)
         z = jax.lax.stop_gradient(self.nets.encoder.apply(ts.params.encoder, t.image))
-        offset = t.state - t.true_state  # the source episode's noise (model_target="true")
+        offset = t.state - t.true_state  # the source step's noise
+        source_ended = t.terminal  # (1) above
         mparams = ts.model.params
         d_max = self.base_env.d_max
 
@@ -245,14 +256,15 @@ class Trainer:
             k_pi, k_m = jax.random.split(k)
             a = self.nets.policy(ts.params.actor, self.nets.features(z, s)).sample(seed=k_pi)
             out = self.model.sample_next(mparams, k_m, s, z, a)
-            # next_state is s~ + the predicted delta: the next noisy state (target "noisy") or
-            # the next true state (target "true"), which gets the source episode's noise back
-            nxt_true = out["next_state"]
+            # out["next_state"] is s~ + the predicted delta: the next noisy state (target
+            # "noisy"; its true counterpart estimated with the source's offset) or the next true
+            # state (target "true"), which gets the source's noise back for the agent's input
             mean_next_dd = s[:, 0] + out["mean_delta"][:, 0]
             if self.model.config.target == "noisy":
-                nxt, dd_now = nxt_true, s[:, 0]
+                nxt, nxt_true, dd_now = out["next_state"], out["next_state"] - offset, s[:, 0]
             else:
-                nxt, dd_now = nxt_true + offset, s_true[:, 0]
+                nxt_true, dd_now = out["next_state"], s_true[:, 0]
+                nxt = nxt_true + offset
             cmd = jax.vmap(self.base_env.commands)(a)
             progress = cfg.progress_weight * (dd_now - mean_next_dd) * d_max
             control = cmd[:, 0] - cfg.turn_weight * jnp.abs(cmd[:, 1])
@@ -260,10 +272,11 @@ class Trainer:
             reward = (progress + control + jnp.where(success, cfg.success_reward, 0.0)
                       + out["termination"] * cfg.collision_reward)
             terminal = jnp.maximum(success.astype(jnp.float32), out["termination"])
+            keep = alive * jnp.where(source_ended > 0, terminal, 1.0)
             record = dict(state=s, true_state=s_true, action=a, reward=reward,
                           cost=out["cost_probability"], collision=out["termination"],
                           next_state=nxt, next_true_state=nxt_true, terminal=terminal,
-                          alive=alive)
+                          alive=keep)
             return (nxt, nxt_true, alive * (1.0 - terminal)), record
 
         _, traj = jax.lax.scan(step, (t.state, t.true_state, t.mask),
@@ -412,7 +425,8 @@ class Trainer:
             mts, model_metrics = self._train_model(ts, k_model)
             ts = ts.replace(model=mts)
             metrics.update(model_metrics)
-            ts = ts.replace(virtual=self._rollouts(ts, k_roll))
+            if self.n_virtual:  # synthetic transitions only where the batches use them
+                ts = ts.replace(virtual=self._rollouts(ts, k_roll))
 
         learning = ~warm
 

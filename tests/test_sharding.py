@@ -24,7 +24,7 @@ SCRIPT = textwrap.dedent("""
         iterations_per_chunk=4, updates_per_iteration=2, warmup_steps=8, buffer_size=400,
         virtual_buffer_size=160, batch_size=32, model_batch_size=16, rollout_batch=16,
         latent_size=16, hidden_sizes=(32, 32), model_hidden=(32, 32), channels=(4, 4, 4),
-        total_steps=64, out="unused"), "cpu")
+        real_ratio=0.5, total_steps=64, out="unused"), "cpu")  # virtual batches sharded too
     trainer = Trainer(cfg)
     results, states = {}, {}
     for n in (8, 1):

@@ -176,7 +176,9 @@ def test_bad_flags_are_refused(open_scene, capsys, tmp_path):
              (["--noise", "loud"], "--noise='loud'"), (["--num-envs", "-2"], "--num-envs=-2"),
              (["--lam", "1.5"], "--lam=1.5"), (["--total-steps", "0"], "--total-steps=0"),
              (["--gamma", "1.0"], "--gamma=1.0"), (["--seeds", "0,x"], "--seeds='0,x'"),
-             (["--algo", "sac", "--shield", "True"], "--shield=True")]
+             (["--algo", "sac", "--shield", "True"], "--shield=True"),
+             (["--algo", "mbpo", "--real-ratio", "1.0"], "--real-ratio=1.0"),
+             (["--encoder-dtype", "float16"], "--encoder-dtype='float16'")]
     for args, message in cases:
         assert main(args) == 2, args
         err = capsys.readouterr().err

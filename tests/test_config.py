@@ -1,0 +1,38 @@
+"""Backend- and algorithm-dependent defaults, and the bfloat16 encoder against the float32 one."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from eirm_jax.config import ALGOS, TrainConfig, resolve
+from eirm_jax.networks import Encoder
+
+
+def test_resolved_defaults():
+    for algo in ALGOS:
+        cpu, notes = resolve(TrainConfig(algo=algo), "cpu")
+        gpu, _ = resolve(TrainConfig(algo=algo), "gpu")
+        assert cpu.encoder_dtype == "float32" and gpu.encoder_dtype == "bfloat16"
+        assert any("CPU preset" in n for n in notes)
+        # only mbpo trains its actor-critic on model rollouts by default
+        assert gpu.real_ratio == (0.5 if algo == "mbpo" else 1.0)
+    # what the user sets is kept
+    c, _ = resolve(TrainConfig(algo="eirm", real_ratio=0.5, encoder_dtype="float32"), "gpu")
+    assert (c.real_ratio, c.encoder_dtype) == (0.5, "float32")
+
+
+def test_bfloat16_encoder_matches_float32():
+    image = jax.random.randint(jax.random.PRNGKey(0), (4, 3, 16, 20, 3), 0, 256).astype(jnp.uint8)
+    f32 = Encoder((8, 16, 16), 32, jnp.dtype("float32"))
+    bf16 = Encoder((8, 16, 16), 32, jnp.dtype("bfloat16"))
+    params = f32.init(jax.random.PRNGKey(1), image)
+    assert jax.tree.structure(params) == jax.tree.structure(bf16.init(jax.random.PRNGKey(1), image))
+    z32, z16 = f32.apply(params, image), bf16.apply(params, image)
+    assert z16.dtype == jnp.float32 and z16.shape == (4, 32)
+    err = np.abs(np.asarray(z32) - np.asarray(z16))
+    assert err.max() < 0.1 and err.mean() < 0.02, err.max()
+    g32 = jax.grad(lambda p: jnp.sum(f32.apply(p, image) ** 2))(params)
+    g16 = jax.grad(lambda p: jnp.sum(bf16.apply(p, image) ** 2))(params)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))  # float32 gradients
+    a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)]) for g in (g32, g16))
+    assert np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.99

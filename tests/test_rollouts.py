@@ -1,0 +1,67 @@
+"""Synthetic transitions (eq. 18) from hand-made real buffers: a source whose real step ended the
+episode yields only transitions the model also ends, and success is judged on the true distance,
+not on the noisy one."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eirm_jax.config import TrainConfig, resolve
+from eirm_jax.trainer import Trainer
+
+SIZES = dict(image_height=8, image_width=10, num_envs=4, buffer_size=64, virtual_buffer_size=256,
+             rollout_batch=64, batch_size=8, model_batch_size=8, latent_size=8, channels=(4, 4, 4),
+             hidden_sizes=(16,), model_hidden=(16,), total_steps=64, iterations_per_chunk=2,
+             eval_episodes=0, out="/tmp/eirm-test-rollouts")
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg, _ = resolve(TrainConfig(scene="office", algo="mbpo", noise="high", **SIZES), "cpu")
+    trainer = Trainer(cfg)
+    assert trainer.n_virtual > 0
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    return trainer, ts, jax.jit(trainer._rollouts)
+
+
+def _fill(ts, noisy_distance, true_distance, terminal):
+    """Every row valid, one episode per env, the given goal distances and terminal flags."""
+    real = ts.real
+    t, e = real.valid.shape
+    state = real.state.at[..., 0].set(noisy_distance)
+    true_state = real.true_state.at[..., 0].set(true_distance)
+    return ts.replace(real=real.replace(
+        state=state, true_state=true_state, valid=jnp.ones((t, e)),
+        terminal=jnp.full((t, e), float(terminal)),
+        episode_step=jnp.broadcast_to(jnp.arange(t, dtype=jnp.int32)[:, None], (t, e)),
+        time=jnp.arange(t, dtype=jnp.int32), cursor=jnp.int32(0), count=jnp.int32(t)))
+
+
+def _written(trainer, virtual):
+    n = trainer.config.rollout_batch * trainer.config.rollout_horizon // trainer.groups
+    take = lambda x: np.asarray(x[:, :n]).reshape(-1)  # noqa: E731
+    return take(virtual.time) >= 0, take(virtual.terminal), take(virtual.collision)
+
+
+def test_ended_sources_keep_only_model_terminated_steps(setup):
+    trainer, ts, rollouts = setup
+    usable, terminal, _ = _written(trainer, rollouts(_fill(ts, 0.5, 0.5, 1), jax.random.PRNGKey(1)))
+    assert 0 < usable.sum() < usable.size  # the untrained model ends some steps, not all
+    assert np.all(terminal[usable] == 1)  # none bootstraps from the source's terminal frame
+    usable, _, _ = _written(trainer, rollouts(_fill(ts, 0.5, 0.5, 0), jax.random.PRNGKey(1)))
+    assert usable.all()  # live sources: every step is kept
+
+
+def test_success_is_judged_on_the_true_distance(setup):
+    trainer, ts, rollouts = setup
+    key = jax.random.PRNGKey(2)
+    # the model sees the same noisy state (at the goal) in both buffers, so it predicts the same
+    # steps; only the true distance differs (at the goal / 0.9 d_max from it)
+    _, terminal, collision = _written(trainer, rollouts(_fill(ts, 0.0, 0.0, 0), key))
+    at_goal = (terminal == 1) & (collision == 0)
+    _, terminal, collision = _written(trainer, rollouts(_fill(ts, 0.0, 0.9, 0), key))
+    far = (terminal == 1) & (collision == 0)
+    assert at_goal.sum() > 0
+    assert np.all(at_goal[far])  # a success far away is one at the goal too ...
+    assert far.sum() < at_goal.sum()  # ... but the noise alone no longer hands it out
