@@ -8,10 +8,20 @@ bias range, AL), as a deployed agent would, whatever noise level the test env ap
 
 Per-episode results: return, success, collision, steps, average and maximum forward velocity
 (AV, MV, over the steps before the episode ended); `summarize` turns them into rates.
+
+As a command, it tests a trained run's checkpoint over scenes and noise levels (the protocol of
+SPEC section 8: 100 episodes at each test level):
+
+    python -m eirm_jax.evaluate --run runs/office-eirm-s0 --noise level0,level1,level2 \
+        [--scenes office,maze] [--episodes 100] [--checkpoint N] [--out FILE]
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import pathlib
+import sys
 from typing import Optional
 
 import jax
@@ -86,3 +96,112 @@ def summarize(totals) -> dict:
         "mean_steps": float(t["steps"].mean()),
         "pl_mean": float((t["pl_sum"] / steps).mean()),
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Test a trained run's checkpoint over scenes and noise levels."""
+
+    run: str
+    """Training output directory (the --out of eirm_jax.train: config.json, checkpoints/)."""
+    noise: str = "level0,level1,level2"
+    """Comma-separated noise presets (Table I); default the three test levels."""
+    scenes: Optional[str] = None
+    """Comma-separated registered scenes; default the training scene."""
+    episodes: int = 100
+    """Episodes per scene, noise level and seed, run in parallel."""
+    checkpoint: Optional[int] = None
+    """Checkpoint number (the chunk it was written after); default the latest."""
+    out: Optional[str] = None
+    """JSON-lines file for the results (replaced atomically); default <run>/test.jsonl."""
+
+
+def _names(flag: str, value: str, allowed) -> list[str]:
+    names = [v for v in value.split(",") if v]
+    bad = [v for v in names if v not in allowed]
+    if bad or not names:
+        raise ValueError(f"--{flag}={value!r} is invalid; allowed: comma-separated names from "
+                         f"{', '.join(allowed)}")
+    return names
+
+
+def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
+    """Restores the checkpoint and evaluates every (scene, noise, seed); returns the rows.
+
+    Episode keys follow the training run's own evaluations (10,000 + seed + env step), so the
+    training noise at the final checkpoint repeats the run's final evaluation."""
+    from eirm_jax import noise as noise_lib
+    from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
+                                     write_text_atomic)
+    from eirm_jax.config import TrainConfig
+    from eirm_jax.train import build
+    from eirm_jax.trainer import Trainer
+
+    if not isinstance(ec.episodes, int) or ec.episodes <= 0:
+        raise ValueError(f"--episodes={ec.episodes!r} is invalid; allowed: a positive integer")
+    noises = _names("noise", ec.noise, noise_lib.PRESET_NAMES)
+    run_dir = pathlib.Path(ec.run)
+    cfg_path, ckpt_dir = run_dir / "config.json", run_dir / "checkpoints"
+    if not cfg_path.is_file():
+        raise CheckpointError(f"--run={ec.run!r}: {cfg_path} does not exist; not a training "
+                              "output directory")
+    try:
+        config = TrainConfig.from_json(json.dumps(load_config_json(cfg_path)))
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{cfg_path} is not a training config: {e}") from None
+    scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else [config.scene]
+    if not ckpt_dir.is_dir():
+        raise CheckpointError(f"--run={ec.run!r}: no checkpoints/ directory")
+    trainer = Trainer(config)
+    seeds = config.seed_list
+    init, _, keys, _ = build(trainer, seeds, 1)
+    checkpointer = Checkpointer(ckpt_dir)
+    steps = sorted(checkpointer.manager.all_steps())
+    number = ec.checkpoint if ec.checkpoint is not None else (steps[-1] if steps else None)
+    if number is None or number not in steps:
+        checkpointer.close()
+        raise CheckpointError(f"--checkpoint={number!r} is invalid; allowed: "
+                              f"{', '.join(map(str, steps)) or 'none (no checkpoint written)'}")
+    try:
+        state, meta = checkpointer.restore(number, init(keys))
+    finally:
+        checkpointer.close()
+    env_step = int(meta["step"])
+    log(f"{config.algo} from {ckpt_dir / str(number)} (env step {env_step:,}): "
+        f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")
+    rows = []
+    for scene in scenes:
+        for noise in noises:
+            evaluate = make_evaluator(trainer, ec.episodes, scene, noise)[0]
+            for i, seed in enumerate(seeds):
+                st = jax.tree.map(lambda x: x[i], state) if len(seeds) > 1 else state
+                mp = st.model.params if st.model is not None else None
+                totals, _ = evaluate(st.params, mp, jax.random.PRNGKey(10_000 + seed + env_step))
+                row = dict(step=env_step, seed=seed, scene=scene, noise=noise, algo=config.algo,
+                           **summarize(totals))
+                rows.append(row)
+                log(f"{scene:>8} {noise:>7} seed {seed}: SR {row['success_rate']:.2f}  "
+                    f"CR {row['collision_rate']:.2f}  AV {row['average_velocity']:.2f} m/s  "
+                    f"MV {row['max_velocity']:.2f} m/s  reward {row['episode_reward']:.1f}")
+    out = pathlib.Path(ec.out) if ec.out else run_dir / "test.jsonl"
+    write_text_atomic(out, "".join(json.dumps(r) + "\n" for r in rows))
+    log(f"results in {out}")
+    return rows
+
+
+def main(argv=None) -> int:
+    import tyro
+
+    from eirm_jax.checkpoint import CheckpointError
+
+    ec = tyro.cli(EvalConfig, args=argv, description=EvalConfig.__doc__)
+    try:
+        run_evaluation(ec)
+    except (CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

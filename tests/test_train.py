@@ -199,3 +199,28 @@ def test_malformed_checkpoint_is_reported(open_scene, learned, tmp_path, capsys)
     capsys.readouterr()
     assert main(_cli_args(total_steps=2 * CHUNK_STEPS, resume=True, **common)) == 2
     assert "cannot be restored" in capsys.readouterr().err
+
+
+def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, learned, tmp_path,
+                                                              capsys):
+    from eirm_jax.evaluate import main
+
+    run_dir = learned["eirm"]["out"]
+    out = tmp_path / "test.jsonl"
+    assert main(["--run", run_dir, "--noise", "normal,level2", "--episodes", "32",
+                 "--out", str(out)]) == 0
+    rows = [json.loads(x) for x in out.read_text().splitlines()]
+    assert [(r["scene"], r["noise"]) for r in rows] == [("open", "normal"), ("open", "level2")]
+    final = learned["eirm"]["final_eval"][0]  # trained under "normal": the same episodes
+    for key in ("success_rate", "collision_rate", "episode_reward", "mean_steps"):
+        assert rows[0][key] == pytest.approx(final[key], rel=1e-5), key
+    assert rows[0]["step"] == final["step"]
+    capsys.readouterr()
+    for args, message in [(["--run", run_dir, "--scenes", "moon"], "--scenes='moon'"),
+                          (["--run", run_dir, "--noise", "loud"], "--noise='loud'"),
+                          (["--run", run_dir, "--episodes", "0"], "--episodes=0"),
+                          (["--run", run_dir, "--checkpoint", "999"], "--checkpoint=999"),
+                          (["--run", str(tmp_path / "nothing")], "not a training output")]:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
