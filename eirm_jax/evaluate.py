@@ -116,12 +116,26 @@ class EvalConfig:
     """JSON-lines file for the results (replaced atomically); default <run>/test.jsonl."""
 
 
+def evaluate_seeds(evaluator, state, seeds, step: int, **fields) -> list[dict]:
+    """One `evaluator` pass per seed of a (seed-stacked when several) `TrainState`: a row each of
+    `fields` and the summary. Episode keys are 10,000 + seed + env step, for the training run's
+    evaluations and the test command's alike."""
+    rows = []
+    for i, seed in enumerate(seeds):
+        pick = (lambda x: x[i]) if len(seeds) > 1 else (lambda x: x)  # noqa: E731
+        params = jax.tree.map(pick, state.params)
+        mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
+        totals, _ = evaluator(params, mp, jax.random.PRNGKey(10_000 + seed + step))
+        rows.append(dict(step=step, seed=seed, **fields, **summarize(totals)))
+    return rows
+
+
 def _names(flag: str, value: str, allowed) -> list[str]:
+    from eirm_jax.config import _fail
+
     names = [v for v in value.split(",") if v]
-    bad = [v for v in names if v not in allowed]
-    if bad or not names:
-        raise ValueError(f"--{flag}={value!r} is invalid; allowed: comma-separated names from "
-                         f"{', '.join(allowed)}")
+    if not names or any(v not in allowed for v in names):
+        _fail(flag, value, f"comma-separated names from {', '.join(allowed)}")
     return names
 
 
@@ -133,12 +147,12 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
     from eirm_jax import noise as noise_lib
     from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
                                      write_text_atomic)
-    from eirm_jax.config import TrainConfig
+    from eirm_jax.config import TrainConfig, _fail
     from eirm_jax.train import build
     from eirm_jax.trainer import Trainer
 
     if not isinstance(ec.episodes, int) or ec.episodes <= 0:
-        raise ValueError(f"--episodes={ec.episodes!r} is invalid; allowed: a positive integer")
+        _fail("episodes", ec.episodes, "a positive integer")
     noises = _names("noise", ec.noise, noise_lib.PRESET_NAMES)
     run_dir = pathlib.Path(ec.run)
     cfg_path, ckpt_dir = run_dir / "config.json", run_dir / "checkpoints"
@@ -146,7 +160,7 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
         raise CheckpointError(f"--run={ec.run!r}: {cfg_path} does not exist; not a training "
                               "output directory")
     try:
-        config = TrainConfig.from_json(json.dumps(load_config_json(cfg_path)))
+        config = TrainConfig.from_dict(load_config_json(cfg_path))
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{cfg_path} is not a training config: {e}") from None
     scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else [config.scene]
@@ -173,14 +187,10 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
     for scene in scenes:
         for noise in noises:
             evaluate = make_evaluator(trainer, ec.episodes, scene, noise)[0]
-            for i, seed in enumerate(seeds):
-                st = jax.tree.map(lambda x: x[i], state) if len(seeds) > 1 else state
-                mp = st.model.params if st.model is not None else None
-                totals, _ = evaluate(st.params, mp, jax.random.PRNGKey(10_000 + seed + env_step))
-                row = dict(step=env_step, seed=seed, scene=scene, noise=noise, algo=config.algo,
-                           **summarize(totals))
+            for row in evaluate_seeds(evaluate, state, seeds, env_step, scene=scene,
+                                      noise=noise, algo=config.algo):
                 rows.append(row)
-                log(f"{scene:>8} {noise:>7} seed {seed}: SR {row['success_rate']:.2f}  "
+                log(f"{scene:>8} {noise:>7} seed {row['seed']}: SR {row['success_rate']:.2f}  "
                     f"CR {row['collision_rate']:.2f}  AV {row['average_velocity']:.2f} m/s  "
                     f"MV {row['max_velocity']:.2f} m/s  reward {row['episode_reward']:.1f}")
     out = pathlib.Path(ec.out) if ec.out else run_dir / "test.jsonl"

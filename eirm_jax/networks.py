@@ -34,7 +34,6 @@ class Encoder(nn.Module):
     latent_size: int
     dtype: jnp.dtype = jnp.float32  # compute dtype of the convs and the projection
 
-
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         """image: uint8 (..., 3, H, W, 3), three frames oldest first -> z (..., latent)."""

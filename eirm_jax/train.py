@@ -170,7 +170,7 @@ def run(config, log=print) -> dict:
 
     from eirm_jax.checkpoint import CheckpointError, Checkpointer, load_config_json, write_text_atomic
     from eirm_jax.config import resolve
-    from eirm_jax.evaluate import make_evaluator, summarize
+    from eirm_jax.evaluate import evaluate_seeds, make_evaluator
     from eirm_jax.trainer import Trainer
 
     backend = jax.default_backend()
@@ -233,15 +233,9 @@ def run(config, log=print) -> dict:
             return None
         if evaluator is None:
             evaluator = make_evaluator(trainer, config.eval_episodes)[0]
-        results = []
-        for i, seed in enumerate(seeds):
-            st = jax.tree.map(lambda x: x[i], state) if len(seeds) > 1 else state
-            mp = st.model.params if st.model is not None else None
-            totals, _ = evaluator(st.params, mp, jax.random.PRNGKey(10_000 + seed + step))
-            res = dict(step=step, seed=seed, noise=config.noise, **summarize(totals))
-            results.append(res)
-            with open(eval_path, "a") as f:
-                f.write(json.dumps(res) + "\n")
+        results = evaluate_seeds(evaluator, state, seeds, step, noise=config.noise)
+        with open(eval_path, "a") as f:
+            f.write("".join(json.dumps(r) + "\n" for r in results))
         return results
 
     tty = sys.stderr.isatty()
