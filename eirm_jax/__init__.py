@@ -9,7 +9,6 @@ Importing this package loads neither MuJoCo nor the environments (`envs`); the t
 (`eirm_jax.train`) does.
 """
 
-from eirm_jax import noise
 from eirm_jax.integrity import (
     K_CONF_95,
     RISK_FORMS,
@@ -38,6 +37,6 @@ __all__ = [
     "EnsembleWorldModel", "IntegrityReport", "K_CONF_95", "Normalizer", "Prediction",
     "RISK_FORMS", "WorldModelBatch", "WorldModelConfig", "WorldModelParams",
     "WorldModelTrainState", "bias_variance", "dual_update", "eirm_risk", "epistemic_variance",
-    "integrity_risk_probability", "k_conf", "monitor", "noise", "noise_variance",
+    "integrity_risk_probability", "k_conf", "monitor", "noise_variance",
     "protection_level",
 ]

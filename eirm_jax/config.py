@@ -14,7 +14,7 @@ import dataclasses
 import json
 from typing import Optional
 
-from eirm_jax import noise as noise_lib
+from envs import noise as noise_lib
 from eirm_jax.integrity import RISK_FORMS
 
 ALGOS = ("sac", "sac_lag", "mbpo", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
@@ -26,13 +26,18 @@ EIRM_FAMILY = ("eirm", "eirm_wo_nu", "eirm_wo_eu")
 # make a paper-size update take about 0.4 s on two cores, so the CPU preset is smaller in every
 # direction: a few minutes end to end instead of hours.
 CPU_PRESET = dict(image_height=16, image_width=20, num_envs=4, total_steps=3000,
-                  iterations_per_chunk=25, updates_per_iteration=2, channels=(16, 32, 32),
+                  iterations_per_chunk=25, channels=(16, 32, 32),
                   latent_size=64, hidden_sizes=(256, 128), model_hidden=(128, 128),
-                  encoder_dtype="float32")
-GPU_PRESET = dict(image_height=128, image_width=160, num_envs=16, total_steps=100_000,
-                  iterations_per_chunk=100, channels=(32, 64, 128), latent_size=256,
+                  encoder_dtype="float32", kernel_size=3, batch_size=64, buffer_size=20_000,
+                  warmup_steps=1000)
+GPU_PRESET = dict(image_height=128, image_width=160, num_envs=64, total_steps=200_000,
+                  iterations_per_chunk=50, channels=(32, 64, 128), latent_size=256,
                   hidden_sizes=(512, 256), model_hidden=(200, 200, 200),
-                  encoder_dtype="bfloat16")
+                  encoder_dtype="bfloat16", kernel_size=5, batch_size=256, buffer_size=100_000,
+                  warmup_steps=5000)
+# Actor-critic updates per env step when --updates-per-iteration is unset (the update-to-data
+# ratio; updates_per_iteration = round(num_envs x this)).
+UTD = {"cpu": 0.5, "gpu": 0.25}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,8 +48,18 @@ class TrainConfig:
     """Registered scene to train in (envs.registered())."""
     algo: str = "eirm"
     """sac | sac_lag | mbpo | smbpo | eirm | eirm_wo_nu | eirm_wo_eu."""
-    noise: str = "high"
-    """Training odometry-noise preset (Table I): normal or high (or level0-2)."""
+    noise: str = "normal"
+    """Training odometry-noise regime (Table I: normal or high, or level0-2) of every episode
+    outside the injection window."""
+    inject: str = "high"
+    """Regime injected into the episodes that start inside --inject-window (paper Fig. 6's noise
+    injection interval); "off" for none. --noise high --inject off trains under high always."""
+    inject_window: tuple[float, float] = (0.4, 0.6)
+    """Start and end of the injection window, as fractions of --total-steps."""
+    bias_source: str = "declared"
+    """Where eq. 21's bias interval comes from: "declared" (default), the interval the
+    localisation source declares with each episode (info["noise_model"]); or a regime name
+    (e.g. "high"), a fixed interval assumed for every episode."""
     seed: int = 0
     """Random seed (ignored when --seeds is given)."""
     seeds: Optional[str] = None
@@ -78,8 +93,9 @@ class TrainConfig:
     2 on CPU."""
     model_updates_per_iteration: int = 1
     """World-model gradient steps per iteration (model-based algorithms)."""
-    warmup_steps: int = 1000
-    """Env steps with uniformly random actions before the policy acts (and learning starts)."""
+    warmup_steps: Optional[int] = None
+    """Env steps with uniformly random actions before the policy acts (and learning starts);
+    default from the preset."""
 
     # ---------------------------------------------------------------- Table III
     actor_lr: float = 1e-3
@@ -92,18 +108,24 @@ class TrainConfig:
     """Temperature learning rate."""
     dual_lr: float = 1e-4
     """Dual learning rate l_d for the Lagrange multiplier (eq. 29)."""
-    gamma: float = 0.999
-    """Discount factor."""
+    gamma: float = 0.99
+    """Discount factor (Table III: 0.999; NOTES.md says why 0.99)."""
+    n_step: int = 3
+    """Steps of real reward summed before the critic bootstraps (n-step returns, DrQ-v2)."""
+    augment_pad: Optional[int] = None
+    """DrQ random-shift augmentation of the critic's images: pad and random-crop by this many
+    pixels (0: off); default about H / 21 (6 at 128 x 160)."""
     cost_gamma: float = 0.99
     """Discount of the cost critic (the per-step risk constraint, SPEC section 7)."""
     tau: float = 0.005
     """Soft target-update coefficient."""
-    batch_size: int = 32
-    """Actor-critic batch size."""
+    batch_size: Optional[int] = None
+    """Actor-critic batch size (Table III: 32); default from the preset."""
     model_batch_size: int = 64
     """World-model batch size per member."""
-    buffer_size: int = 20_000
-    """Real replay buffer capacity (transitions)."""
+    buffer_size: Optional[int] = None
+    """Real replay buffer capacity in transitions, per seed (Table III: 2e4); default from the
+    preset."""
     virtual_buffer_size: int = 20_000
     """Virtual replay buffer capacity (transitions)."""
     real_ratio: Optional[float] = None
@@ -132,6 +154,9 @@ class TrainConfig:
     channels: Optional[tuple[int, ...]] = None
     """Encoder conv filters, 5x5 stride 2 padding 2; default [32, 64, 128] on a GPU (Table II),
     [16, 32, 32] on CPU."""
+    kernel_size: Optional[int] = None
+    """Encoder convolution kernel size (Table II: 5); default 5 on a GPU, 3 on CPU (XLA's CPU
+    convolutions run 5x faster at 3 x 3)."""
     encoder_dtype: Optional[str] = None
     """Compute dtype of the encoder's convolutions and projection: float32 or bfloat16
     (parameters, gradients, optimiser states and everything after the layer norm stay float32);
@@ -153,10 +178,16 @@ class TrainConfig:
     Default on for eirm variants."""
     shield_candidates: int = 8
     """K, candidate actions the shield considers."""
+    train_on_held_out: bool = False
+    """Allow training in a scene registered as held out (the maze: zero-shot tests only)."""
 
     def __post_init__(self):
         if not _DEFERRED[0]:
             validate(self)
+
+    @property
+    def injecting(self) -> bool:
+        return self.inject != "off"
 
     @property
     def seed_list(self) -> tuple[int, ...]:
@@ -220,6 +251,18 @@ def validate(c: TrainConfig) -> None:
         _fail("algo", c.algo, ", ".join(ALGOS))
     if c.noise not in noise_lib.PRESET_NAMES:
         _fail("noise", c.noise, ", ".join(noise_lib.PRESET_NAMES))
+    if c.inject != "off" and c.inject not in noise_lib.PRESET_NAMES:
+        _fail("inject", c.inject, "off, " + ", ".join(noise_lib.PRESET_NAMES))
+    w = c.inject_window
+    if (not isinstance(w, tuple) or len(w) != 2 or not all(isinstance(x, (int, float)) for x in w)
+            or not 0 <= w[0] <= w[1] <= 1):
+        _fail("inject_window", w, "two fractions 0 <= start <= end <= 1")
+    if c.bias_source != "declared" and c.bias_source not in noise_lib.PRESET_NAMES:
+        _fail("bias_source", c.bias_source, "declared, " + ", ".join(noise_lib.PRESET_NAMES))
+    if not envs.scene_spec(c.scene).training and not c.train_on_held_out:
+        _fail("scene", c.scene, "a training scene (" + ", ".join(
+            n for n in envs.registered() if envs.scene_spec(n).training)
+            + f"); {c.scene} is held out for zero-shot tests (--train-on-held-out to insist)")
     if c.risk_form not in RISK_FORMS:
         _fail("risk_form", c.risk_form, ", ".join(RISK_FORMS))
     if c.encoder_dtype not in (None, "float32", "bfloat16"):
@@ -237,14 +280,17 @@ def validate(c: TrainConfig) -> None:
                 "checkpoint_every", "iterations_per_chunk", "updates_per_iteration",
                 "batch_size", "model_batch_size", "buffer_size", "virtual_buffer_size",
                 "rollout_batch", "rollout_horizon", "ensemble_size", "latent_size",
-                "shield_candidates", "devices")
+                "shield_candidates", "devices", "n_step", "kernel_size")
     for f in positive:
         v = getattr(c, f)
         if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v <= 0):
             _fail(f, v, "a positive integer")
-    for f in ("eval_every", "eval_episodes", "warmup_steps", "model_updates_per_iteration", "seed"):
+    for f in ("eval_every", "eval_episodes", "warmup_steps", "model_updates_per_iteration", "seed",
+              "augment_pad"):
         v = getattr(c, f)
-        if not isinstance(v, int) or v < 0:
+        if v is None and f in ("warmup_steps", "augment_pad"):
+            continue
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
             _fail(f, v, "an integer >= 0")
     for f in ("actor_lr", "critic_lr", "model_lr", "alpha_lr", "dual_lr", "init_alpha"):
         if not getattr(c, f) > 0:
@@ -291,8 +337,12 @@ def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:
         notes.append("no GPU found: using the CPU preset "
                      + ", ".join(f"{k}={v}" for k, v in fills.items())
                      + " (set these flags to override; the paper's scale needs a GPU)")
-    if c.updates_per_iteration is None and "updates_per_iteration" not in fills:
-        fills["updates_per_iteration"] = fills.get("num_envs", c.num_envs)
+    if c.updates_per_iteration is None:
+        envs_n = fills.get("num_envs", c.num_envs)
+        fills["updates_per_iteration"] = max(1, round(envs_n * UTD["cpu" if backend == "cpu"
+                                                                  else "gpu"]))
+    if c.augment_pad is None:
+        fills["augment_pad"] = max(1, round(fills.get("image_height", c.image_height) / 21))
     if c.alert_limit is None:
         fills["alert_limit"] = envs.scene_spec(c.scene).alert_limit
     if c.shield is None:

@@ -1,10 +1,12 @@
 """Evaluation (paper Sec. III-C, SPEC section 8): deterministic episodes run in parallel.
 
-`make_evaluator(trainer, episodes, scene=None, noise=None)` returns a jitted
-`evaluate(params, model_params, rng) -> dict` that plays `episodes` episodes side by side (one
-env each, at most `max_steps` decisions, no auto-reset) with the mean action and, when the
-trainer's config has it, the EIRM shield. The monitor keeps the trainer's assumptions (its
-bias range, AL), as a deployed agent would, whatever noise level the test env applies.
+`make_evaluator(trainer, episodes, scene=None)` returns a jitted
+`evaluate(params, model_params, rng, regime) -> dict` that plays `episodes` episodes side by side
+(one env each, at most `max_steps` decisions, no auto-reset) with the mean action and, when the
+trainer's config has it, the EIRM shield. The noise regime (an index into `envs.noise.REGIMES`,
+`envs.noise.regime_index(name)`) is traced data: one compiled evaluator serves every test level.
+The monitor keeps the trainer's alert limit and reads the noise model the test episode's
+localisation source declares (or the run's fixed assumed interval, --bias-source <regime>).
 
 Per-episode results: return, success, collision, steps, average and maximum forward velocity
 (AV, MV, over the steps before the episode ended); `summarize` turns them into rates.
@@ -32,17 +34,18 @@ import envs
 
 
 def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
-                   noise: Optional[str] = None, random_policy: bool = False):
+                   random_policy: bool = False):
     """`random_policy=True` plays uniformly random actions instead (the baseline of tests); it
     needs no camera, so its env does not render."""
     c = trainer.config
     env = envs.make(scene or c.scene, image_height=c.image_height, image_width=c.image_width,
-                    noise=noise or c.noise, render=not random_policy)
+                    noise=c.noise, render=not random_policy)
     steps = env.config.max_steps
 
-    def evaluate(params, model_params, rng):
+    def evaluate(params, model_params, rng, regime):
         k_reset, k_run = jax.random.split(rng)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+        state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes),
+                                                       regime)
 
         def body(carry, k):
             state, alive, totals = carry
@@ -51,11 +54,15 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
                 info = {}
             else:
                 action, _, info = trainer.act(params, model_params, state.obs, k,
-                                              deterministic=True)
+                                              deterministic=True,
+                                              noise_model=state.info["noise_model"])
             nxt = jax.vmap(env.step)(state, action)
             live = alive.astype(jnp.float32)
             speed = nxt.metrics["speed"]
-            pl = info["report"].protection_level if "report" in info else jnp.zeros(episodes)
+            report = info.get("report")
+            pl = report.protection_level if report is not None else jnp.zeros(episodes)
+            alert = (report.alert.astype(jnp.float32) if report is not None
+                     else jnp.zeros(episodes))
             totals = {
                 "return": totals["return"] + live * nxt.reward,
                 "success": jnp.maximum(totals["success"], live * nxt.metrics["success"]),
@@ -64,6 +71,7 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
                 "speed_sum": totals["speed_sum"] + live * speed,
                 "max_speed": jnp.maximum(totals["max_speed"], live * speed),
                 "pl_sum": totals["pl_sum"] + live * pl,
+                "alert_sum": totals["alert_sum"] + live * alert,
             }
             alive = alive & (nxt.done == 0)
             # a finished episode's env keeps stepping (its results are no longer counted)
@@ -72,7 +80,7 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
 
         zeros = jnp.zeros(episodes)
         totals = dict(zip(["return", "success", "collision", "steps", "speed_sum", "max_speed",
-                           "pl_sum"], [zeros] * 7))
+                           "pl_sum", "alert_sum"], [zeros] * 8))
         (_, _, totals), (true_xy, noisy_xy, live) = jax.lax.scan(
             body, (state, jnp.ones(episodes, bool), totals), jax.random.split(k_run, steps))
         totals["goal"] = state.info["goal"]
@@ -95,6 +103,7 @@ def summarize(totals) -> dict:
         "max_velocity": float(t["max_speed"].mean()),
         "mean_steps": float(t["steps"].mean()),
         "pl_mean": float((t["pl_sum"] / steps).mean()),
+        "alert_rate": float(t["alert_sum"].sum() / steps.sum()),
     }
 
 
@@ -116,17 +125,21 @@ class EvalConfig:
     """JSON-lines file for the results (replaced atomically); default <run>/test.jsonl."""
 
 
-def evaluate_seeds(evaluator, state, seeds, step: int, **fields) -> list[dict]:
-    """One `evaluator` pass per seed of a (seed-stacked when several) `TrainState`: a row each of
-    `fields` and the summary. Episode keys are 10,000 + seed + env step, for the training run's
-    evaluations and the test command's alike."""
+def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> list[dict]:
+    """One `evaluator` pass per seed of a (seed-stacked when several) `TrainState` under the
+    noise regime `noise`: a row each of `fields` and the summary. Episode keys are
+    10,000 + seed + env step, for the training run's evaluations and the test command's
+    alike."""
+    from envs import noise as noise_lib
+
+    regime = jnp.int32(noise_lib.regime_index(noise))
     rows = []
     for i, seed in enumerate(seeds):
         pick = (lambda x: x[i]) if len(seeds) > 1 else (lambda x: x)  # noqa: E731
         params = jax.tree.map(pick, state.params)
         mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
-        totals, _ = evaluator(params, mp, jax.random.PRNGKey(10_000 + seed + step))
-        rows.append(dict(step=step, seed=seed, **fields, **summarize(totals)))
+        totals, _ = evaluator(params, mp, jax.random.PRNGKey(10_000 + seed + step), regime)
+        rows.append(dict(step=step, seed=seed, noise=noise, **fields, **summarize(totals)))
     return rows
 
 
@@ -144,7 +157,7 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
 
     Episode keys follow the training run's own evaluations (10,000 + seed + env step), so the
     training noise at the final checkpoint repeats the run's final evaluation."""
-    from eirm_jax import noise as noise_lib
+    from envs import noise as noise_lib
     from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
                                      write_text_atomic)
     from eirm_jax.config import TrainConfig, _fail
@@ -185,10 +198,10 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
         f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")
     rows = []
     for scene in scenes:
+        evaluate = make_evaluator(trainer, ec.episodes, scene)[0]  # one compilation per scene
         for noise in noises:
-            evaluate = make_evaluator(trainer, ec.episodes, scene, noise)[0]
-            for row in evaluate_seeds(evaluate, state, seeds, env_step, scene=scene,
-                                      noise=noise, algo=config.algo):
+            for row in evaluate_seeds(evaluate, state, seeds, env_step, noise, scene=scene,
+                                      algo=config.algo):
                 rows.append(row)
                 log(f"{scene:>8} {noise:>7} seed {row['seed']}: SR {row['success_rate']:.2f}  "
                     f"CR {row['collision_rate']:.2f}  AV {row['average_velocity']:.2f} m/s  "

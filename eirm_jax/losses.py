@@ -14,22 +14,27 @@ def masked_mean(x, mask):
     return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
-def soft_td_target(reward, terminal, next_q_min, next_log_prob, alpha, gamma):
+def soft_td_target(reward, terminal, next_q_min, next_log_prob, alpha, gamma, steps=1):
     """Soft Bellman target of SAC (Haarnoja et al. 2018, eq. 3; the paper's eq. 1 with the entropy
-    bonus): y = r + gamma (1 - d) [min_j Q'_j(s', a') - alpha log pi(a' | s')], a' ~ pi(. | s')."""
-    return reward + gamma * (1.0 - terminal) * (next_q_min - alpha * next_log_prob)
+    bonus): y = r + gamma (1 - d) [min_j Q'_j(s', a') - alpha log pi(a' | s')], a' ~ pi(. | s').
+
+    n-step form (DrQ-v2, Yarats et al. 2022): `reward` is the discounted sum of the `steps`
+    rewards the sample spans and the bootstrap is discounted by gamma ** steps."""
+    return reward + gamma ** steps * (1.0 - terminal) * (next_q_min - alpha * next_log_prob)
 
 
-def cost_td_target(risk, terminal, next_cost_q, gamma, failure=0.0):
+def cost_td_target(risk, terminal, next_cost_q, gamma, failure=0.0, steps=1):
     """Target of the cost critic on the per-step risk (the constraint of eq. 26 in its per-step,
     discounted form): y_c = EIRM(s, a) + gamma_c (1 - d) Q_c'(s', a') + gamma_c f / (1 - gamma_c).
 
     A collision (`failure` f = 1) ends the episode in an absorbing unsafe state whose risk is 1
     for ever after; without that term a risk floor (the PL term under high noise never drops to
     zero) would make crashing the cheapest way to stop paying risk. A success ends in a safe
-    absorbing state (no further risk)."""
-    return (risk + gamma * (1.0 - terminal) * next_cost_q
-            + gamma * failure / (1.0 - gamma))
+    absorbing state (no further risk). n-step form: `risk` sums the `steps` per-step risks
+    discounted by gamma_c, and both the bootstrap and the absorbing tail start gamma_c ** steps
+    later."""
+    g = gamma ** steps
+    return risk + g * (1.0 - terminal) * next_cost_q + g * failure / (1.0 - gamma)
 
 
 def critic_loss(q, target, mask):

@@ -33,6 +33,7 @@ class Encoder(nn.Module):
     channels: tuple[int, ...]
     latent_size: int
     dtype: jnp.dtype = jnp.float32  # compute dtype of the convs and the projection
+    kernel_size: int = 5  # Table II: 5 x 5
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
@@ -41,8 +42,10 @@ class Encoder(nn.Module):
         f, h, w, c = image.shape[-4:]
         x = image.reshape((-1, f, h, w, c)).astype(self.dtype) / 255.0
         x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, f * c))  # frames as channels
+        k = self.kernel_size
         for ch in self.channels:
-            x = nn.leaky_relu(nn.Conv(ch, (5, 5), strides=(2, 2), padding=2, dtype=self.dtype)(x))
+            x = nn.leaky_relu(nn.Conv(ch, (k, k), strides=(2, 2), padding=k // 2,
+                                      dtype=self.dtype)(x))
         x = x.reshape((x.shape[0], -1))
         x = nn.Dense(self.latent_size, dtype=self.dtype)(x).astype(jnp.float32)
         z = nn.tanh(nn.LayerNorm()(x))
@@ -91,6 +94,20 @@ class CostCritic(nn.Module):
     @nn.compact
     def __call__(self, features, action):
         return MLP(self.hidden_sizes, 1)(jnp.concatenate([features, action], -1))[..., 0]
+
+
+def random_shift(rng, images: jax.Array, pad: int) -> jax.Array:
+    """DrQ's image augmentation (Yarats et al. 2021): pad each sample's frames by `pad` pixels
+    (edge values) and crop back at a random offset, the same offset for the frames of a sample.
+
+    images: uint8 (B, F, H, W, C) -> the same shape."""
+    if pad == 0:
+        return images
+    b, f, h, w, c = images.shape
+    padded = jnp.pad(images, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    offset = jax.random.randint(rng, (b, 2), 0, 2 * pad + 1)
+    crop = lambda img, o: jax.lax.dynamic_slice(img, (0, o[0], o[1], 0), (f, h, w, c))  # noqa: E731
+    return jax.vmap(crop)(padded, offset)
 
 
 def squashed_gaussian(mean, log_std) -> distrax.Distribution:
@@ -147,8 +164,9 @@ class Networks(struct.PyTreeNode):
 
 
 def make_networks(channels, latent_size, hidden_sizes, action_size=2,
-                  state_indices=(0, 1), encoder_dtype="float32") -> Networks:
-    return Networks(encoder=Encoder(tuple(channels), latent_size, jnp.dtype(encoder_dtype)),
+                  state_indices=(0, 1), encoder_dtype="float32", kernel_size=5) -> Networks:
+    return Networks(encoder=Encoder(tuple(channels), latent_size, jnp.dtype(encoder_dtype),
+                                    kernel_size),
                     actor=Actor(tuple(hidden_sizes), action_size),
                     critic=TwinCritic(tuple(hidden_sizes)),
                     cost_critic=CostCritic(tuple(hidden_sizes)),

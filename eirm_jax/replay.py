@@ -9,6 +9,14 @@ sampling time from rows k-2 .. k+1, repeating the first frame of an episode as t
 A row becomes sampleable once row k+1 exists; a transition across an episode boundary (the
 auto-reset call, see envs.wrappers) is stored with valid = 0 and weighs nothing.
 
+n-step returns. `sample(..., n_step=n, gamma=g, cost_gamma=gc)` returns transitions that run
+up to n real steps ahead: `reward` is the discounted sum r_k + g r_{k+1} + ... over the steps
+used, `risk` the same sum of the stored per-step constraint signal under gc, `steps` how many
+steps were used (fewer than n where the episode ended or was cut off earlier) and `next_*` the
+observation the target bootstraps from, o_{k+steps}. A terminal step (success, collision) ends
+the sum with `terminal` = 1; a truncation ends it at the truncated episode's last observation,
+which is bootstrapped from.
+
 Virtual buffer. Synthetic transitions (eq. 18) keep their own low-dimensional states and point at
 the real row they branched from for their images; one whose source row has since been
 overwritten is masked out.
@@ -42,7 +50,10 @@ class Transitions:
     action: jax.Array  # (B, A)
     reward: jax.Array  # (B,)
     cost: jax.Array  # (B,) env cost c (real) or predicted cost probability (virtual)
-    collision: jax.Array  # (B,)
+    risk: jax.Array  # (B,) the constraint signal (n-step discounted sum for real samples)
+    bias_var: jax.Array  # (B,) the monitor's sigma_bias^2 in the sample's episode
+    collision: jax.Array  # (B,) the (last) step used ended in a collision
+    steps: jax.Array  # (B,) real steps the sample spans (1 for virtual ones)
     next_image: jax.Array  # uint8 (B, 3, H, W, 3)
     next_state: jax.Array  # (B, S)
     next_true_state: jax.Array  # (B, S)
@@ -60,6 +71,8 @@ class RealBuffer:
     action: jax.Array  # (T, E, A)
     reward: jax.Array  # (T, E)
     cost: jax.Array  # (T, E)
+    risk: jax.Array  # (T, E) the algorithm's per-step constraint signal of the executed action
+    bias_var: jax.Array  # (T, E) the monitor's sigma_bias^2 (eq. 21) in the row's episode
     collision: jax.Array  # (T, E)
     terminal: jax.Array  # (T, E)
     valid: jax.Array  # (T, E)
@@ -77,7 +90,8 @@ class RealBuffer:
         return cls(frames=jnp.zeros((rows, envs, height, width, 3), jnp.uint8),
                    state=z(state_size), true_state=z(state_size),
                    episode_step=jnp.zeros((rows, envs), jnp.int32), action=z(action_size),
-                   reward=z(), cost=z(), collision=z(), terminal=z(), valid=z(),
+                   reward=z(), cost=z(), risk=z(), bias_var=z(), collision=z(), terminal=z(),
+                   valid=z(),
                    time=jnp.full((rows,), -(2 ** 30), jnp.int32), cursor=jnp.int32(0),
                    count=jnp.int32(0))
 
@@ -85,8 +99,8 @@ class RealBuffer:
     def rows(self) -> int:
         return self.frames.shape[0]
 
-    def add(self, time, frame, state, true_state, episode_step, action, reward, cost, collision,
-            terminal, valid) -> "RealBuffer":
+    def add(self, time, frame, state, true_state, episode_step, action, reward, cost, risk,
+            bias_var, collision, terminal, valid) -> "RealBuffer":
         """Writes one row (every leaf has a leading env axis)."""
         c = self.cursor
         up = lambda buf, x: buf.at[c].set(x.astype(buf.dtype))  # noqa: E731
@@ -94,8 +108,8 @@ class RealBuffer:
             frames=up(self.frames, frame), state=up(self.state, state),
             true_state=up(self.true_state, true_state),
             episode_step=up(self.episode_step, episode_step), action=up(self.action, action),
-            reward=up(self.reward, reward), cost=up(self.cost, cost),
-            collision=up(self.collision, collision), terminal=up(self.terminal, terminal),
+            reward=up(self.reward, reward), cost=up(self.cost, cost), risk=up(self.risk, risk),
+            bias_var=up(self.bias_var, bias_var), collision=up(self.collision, collision), terminal=up(self.terminal, terminal),
             valid=up(self.valid, valid), time=self.time.at[c].set(time),
             cursor=(c + 1) % self.rows, count=self.count + 1)
 
@@ -110,18 +124,35 @@ class RealBuffer:
                          row], -1) % t  # (B, 3)
         return self.frames[idx, env[:, None]]  # (B, 3, H, W, 3)
 
-    def gather(self, row, env, mask) -> Transitions:
+    def gather(self, row, env, mask, n_step: int = 1, gamma: float = 1.0,
+               cost_gamma: float = 1.0) -> Transitions:
+        """Transitions from rows `row` of envs `env`, spanning up to `n_step` steps (module doc);
+        rows row .. row + n_step must have been written."""
         t = self.rows
-        nxt = (row + 1) % t
         ep = self.episode_step[row, env]
+        alive = jnp.ones_like(mask)
+        ret = risk = steps = terminal = collision = jnp.zeros_like(mask)
+        for j in range(n_step):
+            r = (row + j) % t
+            # row k itself counts if it is valid (that is the mask); a later row that is not
+            # valid holds the last observation of an episode that ended before it
+            use = alive if j == 0 else alive * self.valid[r, env]
+            ret = ret + use * gamma ** j * self.reward[r, env]
+            risk = risk + use * cost_gamma ** j * self.risk[r, env]
+            steps = steps + use
+            terminal = jnp.maximum(terminal, use * self.terminal[r, env])
+            collision = jnp.maximum(collision, use * self.collision[r, env])
+            alive = use * (1.0 - self.terminal[r, env])
+        n = steps.astype(jnp.int32)
+        nxt = (row + n) % t
         return Transitions(
             image=self._stack(row, env, ep), state=self.state[row, env],
             true_state=self.true_state[row, env], action=self.action[row, env],
-            reward=self.reward[row, env], cost=self.cost[row, env],
-            collision=self.collision[row, env], next_image=self._stack(nxt, env, ep + 1),
-            next_state=self.state[nxt, env], next_true_state=self.true_state[nxt, env],
-            terminal=self.terminal[row, env], mask=mask * self.valid[row, env],
-            virtual=jnp.zeros_like(mask))
+            reward=ret, cost=self.cost[row, env], risk=risk, bias_var=self.bias_var[row, env],
+            collision=collision, steps=steps,
+            next_image=self._stack(nxt, env, ep + n), next_state=self.state[nxt, env],
+            next_true_state=self.true_state[nxt, env], terminal=terminal,
+            mask=mask * self.valid[row, env], virtual=jnp.zeros_like(mask))
 
     def group_axes(self) -> "RealBuffer":
         """vmap axes of a `grouped` view: the group axis of per-env leaves, none elsewhere."""
@@ -134,33 +165,40 @@ class RealBuffer:
         split = lambda x: x.reshape((t, groups, e // groups) + x.shape[2:])  # noqa: E731
         return self.replace(**{f: split(getattr(self, f)) for f in PER_ENV_FIELDS})
 
-    def sample_index(self, rng, groups: int, per_group: int):
-        """(row, env-within-group, mask), each (G, per_group), uniform over sampleable rows."""
+    def sample_index(self, rng, groups: int, per_group: int, min_age: int = 1):
+        """(row, env-within-group, mask), each (G, per_group), uniform over the rows that have
+        `min_age` newer rows after them (an n-step sample needs n)."""
         k_age, k_env = jax.random.split(rng)
         top = self.max_age()
         shape = (groups, per_group)
-        age = jax.random.randint(k_age, shape, 1, jnp.maximum(top, 1) + 1)
+        age = jax.random.randint(k_age, shape, min_age, jnp.maximum(top, min_age) + 1)
         row = (self.cursor - 1 - age) % self.rows
         env = jax.random.randint(k_env, shape, 0, self.frames.shape[1] // groups)
-        mask = jnp.where(top >= 1, 1.0, 0.0) * jnp.ones(shape)
+        mask = jnp.where(top >= min_age, 1.0, 0.0) * jnp.ones(shape)
         return row, env, mask
 
-    def sample(self, rng, size: int, groups: int) -> Transitions:
+    def sample(self, rng, size: int, groups: int, n_step: int = 1, gamma: float = 1.0,
+               cost_gamma: float = 1.0) -> Transitions:
         """`size` transitions as G groups of size / G; leading axis `size`, group-major."""
-        idx = self.sample_index(rng, groups, size // groups)
-        return self.gather_grouped(groups, *idx)
+        if self.rows < n_step + 4:
+            raise ValueError(f"a buffer of {self.rows} rows per env cannot hold {n_step}-step "
+                             "samples; raise buffer_size or lower n_step")
+        idx = self.sample_index(rng, groups, size // groups, min_age=n_step)
+        return self.gather_grouped(groups, *idx, n_step=n_step, gamma=gamma,
+                                   cost_gamma=cost_gamma)
 
-    def gather_grouped(self, groups: int, row, env, mask) -> Transitions:
+    def gather_grouped(self, groups: int, row, env, mask, n_step: int = 1, gamma: float = 1.0,
+                       cost_gamma: float = 1.0) -> Transitions:
         """Gathers (G, n) indices group by group and flattens to (G * n,)."""
         view = self.grouped(groups)
-        out = jax.vmap(RealBuffer.gather, in_axes=(self.group_axes(), 0, 0, 0))(view, row, env,
-                                                                              mask)
+        gather = lambda b, r, e, m: b.gather(r, e, m, n_step, gamma, cost_gamma)  # noqa: E731
+        out = jax.vmap(gather, in_axes=(self.group_axes(), 0, 0, 0))(view, row, env, mask)
         return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
 
 
 # RealBuffer leaves with an env axis (axis 1); `time`, `cursor` and `count` have none.
 PER_ENV_FIELDS = ("frames", "state", "true_state", "episode_step", "action", "reward", "cost",
-                  "collision", "terminal", "valid")
+                  "risk", "bias_var", "collision", "terminal", "valid")
 
 
 @struct.dataclass
@@ -176,6 +214,7 @@ class VirtualBuffer:
     action: jax.Array  # (G, n, A)
     reward: jax.Array  # (G, n)
     cost: jax.Array  # (G, n) predicted cost probability
+    risk: jax.Array  # (G, n) the constraint signal of the synthetic step
     collision: jax.Array  # (G, n)
     next_state: jax.Array  # (G, n, S)
     next_true_state: jax.Array  # (G, n, S)
@@ -189,7 +228,7 @@ class VirtualBuffer:
         z = lambda *s: jnp.zeros((groups, n) + s, jnp.float32)  # noqa: E731
         i = jnp.zeros((groups, n), jnp.int32)
         return cls(row=i, env=i, time=i, state=z(state_size), true_state=z(state_size),
-                   action=z(action_size), reward=z(), cost=z(), collision=z(),
+                   action=z(action_size), reward=z(), cost=z(), risk=z(), collision=z(),
                    next_state=z(state_size), next_true_state=z(state_size), terminal=z(),
                    cursor=jnp.int32(0), count=jnp.int32(0))
 
@@ -222,8 +261,9 @@ class VirtualBuffer:
             ep = rb.episode_step[row, env]
             return Transitions(
                 image=rb._stack(row, env, ep), state=vb.state[i], true_state=vb.true_state[i],
-                action=vb.action[i], reward=vb.reward[i], cost=vb.cost[i],
-                collision=vb.collision[i],
+                action=vb.action[i], reward=vb.reward[i], cost=vb.cost[i], risk=vb.risk[i],
+                bias_var=rb.bias_var[row, env],
+                collision=vb.collision[i], steps=jnp.ones(i.shape),
                 next_image=rb._stack((row + 1) % rb.rows, env, ep + 1),
                 next_state=vb.next_state[i], next_true_state=vb.next_true_state[i],
                 terminal=vb.terminal[i], mask=mask, virtual=jnp.ones(i.shape))

@@ -233,7 +233,7 @@ def run(config, log=print) -> dict:
             return None
         if evaluator is None:
             evaluator = make_evaluator(trainer, config.eval_episodes)[0]
-        results = evaluate_seeds(evaluator, state, seeds, step, noise=config.noise)
+        results = evaluate_seeds(evaluator, state, seeds, step, config.noise)
         with open(eval_path, "a") as f:
             f.write("".join(json.dumps(r) + "\n" for r in results))
         return results

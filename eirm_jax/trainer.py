@@ -5,15 +5,18 @@
 jittable (and vmappable over seeds, purejaxrl style). One iteration is:
 
   1. act in the vectorised env with the noisy observation (random actions during warm-up; the
-     EIRM shield picks among K candidates when on), step every env once;
-  2. write the row to the real buffer;
+     EIRM shield picks among K candidates when on), step every env once; episodes that start
+     now draw the noise regime of the training schedule (`--noise`, with `--inject` inside
+     `--inject-window`), and the monitor reads each episode's declared noise model;
+  2. write the row to the real buffer, with the executed action's constraint signal (EIRM for
+     the eirm family and smbpo, the env cost for sac_lag);
   3. world model (model-based algos): merge the new transitions into the normalisers, then
      gradient steps on per-member bootstrap batches (eq. 17);
   4. synthetic transitions from a random member, k-step rollouts under the policy (eq. 18) into
      the virtual buffer;
-  5. `updates_per_iteration` actor-critic updates on real/virtual mixes: twin reward critics,
-     the cost critic on the algorithm's risk signal, the actor on the Lagrangian (eq. 27), the
-     temperature;
+  5. `updates_per_iteration` actor-critic updates on real/virtual mixes (n-step real samples,
+     random-shift augmented images): twin reward critics, the cost critic on the stored risk
+     signal, the actor on the Lagrangian (eq. 27), the temperature;
   6. the dual step on beta (eq. 29) from the executed actions' per-step risk.
 
 No Python loop runs over environments, members or batch elements: they are vmap axes or array
@@ -33,9 +36,9 @@ from flax import struct
 import envs
 from eirm_jax import integrity as im
 from eirm_jax import losses
-from eirm_jax import noise as noise_lib
+from envs import noise as noise_lib
 from eirm_jax.config import EIRM_FAMILY, TrainConfig
-from eirm_jax.networks import AgentParams, make_networks
+from eirm_jax.networks import AgentParams, make_networks, random_shift
 from eirm_jax.replay import PER_ENV_FIELDS, RealBuffer, Transitions, VirtualBuffer, concat
 from eirm_jax.world_model import (
     EnsembleWorldModel,
@@ -70,7 +73,8 @@ class Trainer:
         unresolved = [f for f in ("num_envs", "image_height", "image_width", "total_steps",
                                   "updates_per_iteration", "iterations_per_chunk", "channels",
                                   "latent_size", "hidden_sizes", "model_hidden", "alert_limit",
-                                  "shield", "encoder_dtype", "real_ratio")
+                                  "shield", "encoder_dtype", "real_ratio", "batch_size",
+                                  "buffer_size", "warmup_steps", "augment_pad", "kernel_size")
                       if getattr(config, f) is None]
         if unresolved:
             raise ValueError(f"Trainer needs a resolved config (eirm_jax.config.resolve); "
@@ -82,15 +86,16 @@ class Trainer:
         self.num_envs = c.num_envs
         self.state_size = envs.STATE_SIZE
         self.nets = make_networks(c.channels, c.latent_size, c.hidden_sizes, ACTION_SIZE,
-                                  encoder_dtype=c.encoder_dtype)
+                                  encoder_dtype=c.encoder_dtype, kernel_size=c.kernel_size)
         self.target_entropy = -float(ACTION_SIZE)
         self.critic_tx = optax.adam(c.critic_lr)
         self.actor_tx = optax.adam(c.actor_lr)
         self.alpha_tx = optax.adam(c.alpha_lr)
         self.rows = c.buffer_size // c.num_envs
-        if self.rows < 8:
-            raise ValueError(f"--buffer-size={c.buffer_size} is too small for "
-                             f"--num-envs={c.num_envs}: need at least 8 rows per env")
+        if self.rows < 8 + c.n_step:
+            raise ValueError(f"--buffer-size={c.buffer_size} is invalid for "
+                             f"--num-envs={c.num_envs} and --n-step={c.n_step}; allowed: at "
+                             f"least {(8 + c.n_step) * c.num_envs} ({8 + c.n_step} rows per env)")
         self.model: Optional[EnsembleWorldModel] = None
         if c.model_based:
             self.model = EnsembleWorldModel(
@@ -99,15 +104,22 @@ class Trainer:
                                  learning_rate=c.model_lr, batch_size=c.model_batch_size,
                                  position_indices=envs.nav_env.POSITION_INDICES,
                                  target=c.model_target))
+        # the training noise schedule: regimes as indices (episode state, see envs.noise)
+        self.base_regime = noise_lib.regime_index(c.noise)
+        self.inject_regime = noise_lib.regime_index(c.inject) if c.injecting else self.base_regime
         # the monitor's terms per algorithm (SPEC section 6-7)
-        preset = noise_lib.preset(c.noise)
-        lo, hi = preset.bias_range(self.base_env.config.random_bias_sign)
-        pos = noise_lib.POSITION  # the monitored components: noisy x, y
-        self.bias_var = float(im.bias_variance(lo[pos], hi[pos])) if c.algo in EIRM_FAMILY else 0.0
+        self.use_bias = c.algo in EIRM_FAMILY
+        self.assumed_bias_var = None  # eq. 21 from a fixed interval (--bias-source <regime>)
+        if c.bias_source != "declared":
+            lo, hi = noise_lib.preset(c.bias_source).bias_range(
+                self.base_env.config.random_bias_sign)
+            pos = noise_lib.POSITION
+            self.assumed_bias_var = float(im.bias_variance(lo[pos], hi[pos]))
         self.use_noise = c.algo in ("eirm", "eirm_wo_eu")
         self.use_epistemic = c.algo in ("eirm", "eirm_wo_nu", "smbpo")
         self.k_conf = float(im.k_conf(c.eta))
-        self.n_real = c.batch_size if not c.model_based else max(1, round(c.batch_size * c.real_ratio))
+        self.n_real = (c.batch_size if not c.model_based
+                       else max(1, round(c.batch_size * c.real_ratio)))
         self.n_virtual = c.batch_size - self.n_real
         # replay is sampled in env groups (see eirm_jax.replay): every sampled batch size must
         # split evenly over them, and a device count must divide their number
@@ -140,22 +152,28 @@ class Trainer:
             iteration=jnp.int32(0))
 
     # ------------------------------------------------------------------ the monitor
-    def report(self, model_params, state, z, action) -> im.IntegrityReport:
+    def bias_variance(self, noise_model) -> jax.Array:
+        """sigma_bias^2 of eq. 21 over the monitored position components, per episode: from the
+        interval the localisation source declares (`noise_model`, an `envs.noise.NoiseModel`
+        with leading env axes), or the fixed assumed one (--bias-source <regime>); 0 for
+        algorithms without the bias term."""
+        if not self.use_bias:
+            return jnp.float32(0.0)
+        if self.assumed_bias_var is not None:
+            return jnp.float32(self.assumed_bias_var)
+        if noise_model is None:
+            raise ValueError("the monitor reads the declared noise model (--bias-source "
+                             "declared) but none was given")
+        pos = noise_lib.POSITION
+        return im.bias_variance(noise_model.bias_low[..., pos], noise_model.bias_high[..., pos])
+
+    def report(self, model_params, state, z, action, bias_var) -> im.IntegrityReport:
         """PL and EIRM of (state, action) under the algorithm's monitor (model-based only)."""
         c = self.config
-        return im.monitor(self.model, model_params, state, z, action, bias_var=self.bias_var,
+        return im.monitor(self.model, model_params, state, z, action, bias_var=bias_var,
                           alert_limit=c.alert_limit, lam=c.lam, risk_form=c.risk_form,
                           k_conf=self.k_conf, use_noise=self.use_noise,
                           use_epistemic=self.use_epistemic)
-
-    def risk(self, model_params, state, z, action, cost):
-        """The constraint signal of a transition: env cost (sac_lag) or EIRM (eq. 25) with the
-        observed (real) or predicted (virtual) cost as its c_t."""
-        c = self.config
-        if not c.model_based:
-            return cost, None
-        rep = self.report(model_params, state, z, action)
-        return self.eirm_from_pl(rep.protection_level, cost), rep
 
     def eirm_from_pl(self, pl, cost):
         """EIRM (eq. 25, the configured form) of given PL and cost c_t."""
@@ -164,8 +182,12 @@ class Trainer:
 
     # ------------------------------------------------------------------ acting
     def act(self, params: AgentParams, model_params, obs, rng, deterministic: bool,
-            explore_uniform=None):
-        """Actions for a batch of observations (E, ...); returns (action, info dict).
+            explore_uniform=None, noise_model=None):
+        """Actions for a batch of observations (E, ...); returns (action, z, info dict), where
+        z is the visual latent and info holds the monitor's report of the executed action
+        (model-based algorithms) and the shield's choices. `noise_model` is the error model the
+        localisation source declares with the observation (`info["noise_model"]`), which the
+        monitor's eq. 21 reads (--bias-source declared).
 
         With the shield (SPEC section 6) the agent draws K candidates; the default one (a
         policy sample, or the mean when deterministic) runs if its EIRM <= epsilon, else the
@@ -182,11 +204,13 @@ class Trainer:
             uniform = jax.random.uniform(k_uniform, default.shape, minval=-1.0, maxval=1.0)
             default = jnp.where(explore_uniform[:, None], uniform, default)
         info = {}
+        bias_var = self.bias_variance(noise_model) if self.model is not None else None
         if c.shield:
             k = c.shield_candidates
             samples = dist.sample(seed=k_cand, sample_shape=(k - 1,))  # (K-1, E, A)
             cands = jnp.concatenate([default[None], samples], 0).swapaxes(0, 1)  # (E, K, A)
-            rep = self.report(model_params, obs["state"][:, None], z[:, None], cands)  # (E, K)
+            rep = self.report(model_params, obs["state"][:, None], z[:, None], cands,
+                              jnp.asarray(bias_var)[..., None])  # (E, K)
             q = jnp.min(self.nets.critic.apply(
                 params.critic, jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]),
                 cands), axis=0)
@@ -203,7 +227,7 @@ class Trainer:
         else:
             action = default
             if self.model is not None:
-                info["report"] = self.report(model_params, obs["state"], z, action)
+                info["report"] = self.report(model_params, obs["state"], z, action, bias_var)
         return action, z, info
 
     # ------------------------------------------------------------------ world model
@@ -273,8 +297,13 @@ class Trainer:
                       + out["termination"] * cfg.collision_reward)
             terminal = jnp.maximum(success.astype(jnp.float32), out["termination"])
             keep = alive * jnp.where(source_ended > 0, terminal, 1.0)
+            if c.constrained:  # the constraint signal with the predicted cost as its c_t
+                pl = self.report(mparams, s, z, a, t.bias_var).protection_level
+                risk = self.eirm_from_pl(pl, out["cost_probability"])
+            else:
+                risk = out["cost_probability"]
             record = dict(state=s, true_state=s_true, action=a, reward=reward,
-                          cost=out["cost_probability"], collision=out["termination"],
+                          cost=out["cost_probability"], risk=risk, collision=out["termination"],
                           next_state=nxt, next_true_state=nxt_true, terminal=terminal,
                           alive=keep)
             return (nxt, nxt_true, alive * (1.0 - terminal)), record
@@ -298,7 +327,8 @@ class Trainer:
     # ------------------------------------------------------------------ actor-critic
     def _sample_batch(self, ts: TrainState, rng) -> Transitions:
         k_real, k_virt = jax.random.split(rng)
-        real = ts.real.sample(k_real, self.n_real, self.groups)
+        c = self.config
+        real = ts.real.sample(k_real, self.n_real, self.groups, c.n_step, c.gamma, c.cost_gamma)
         if self.n_virtual == 0:
             return real
         virtual = ts.virtual.sample(k_virt, self.n_virtual, ts.real, ts.iteration)
@@ -308,37 +338,39 @@ class Trainer:
         """One SAC-Lagrangian update (critics with encoder, actor, temperature, targets)."""
         c = self.config
         nets = self.nets
-        k_batch, k_next, k_pi = jax.random.split(rng, 3)
+        k_batch, k_next, k_pi, k_aug, k_aug_next = jax.random.split(rng, 5)
         batch = self._sample_batch(ts, k_batch)
         p = ts.params
         alpha = jnp.exp(p.log_alpha)
-        mparams = ts.model.params if ts.model is not None else None
+        # DrQ: independent random shifts of the observation and the bootstrap observation
+        image = random_shift(k_aug, batch.image, c.augment_pad)
+        next_image = random_shift(k_aug_next, batch.next_image, c.augment_pad)
 
-        # targets, with the EMA encoder
-        z_next = nets.encoder.apply(p.target_encoder, batch.next_image)
+        # targets, with the EMA encoder, bootstrapped `steps` real steps ahead
+        z_next = nets.encoder.apply(p.target_encoder, next_image)
         f_next = nets.features(z_next, batch.next_state)
         next_dist = nets.policy(p.actor, f_next)
         a_next, logp_next = next_dist.sample_and_log_prob(seed=k_next)
         q_next = jnp.min(nets.critic.apply(p.target_critic, f_next, a_next), 0)
-        y = losses.soft_td_target(batch.reward, batch.terminal, q_next, logp_next, alpha, c.gamma)
+        y = losses.soft_td_target(batch.reward, batch.terminal, q_next, logp_next, alpha, c.gamma,
+                                  batch.steps)
         qc_next = nets.cost_critic.apply(p.target_cost_critic, f_next, a_next)
+        risk = batch.risk
+        y_c = losses.cost_td_target(risk, batch.terminal, qc_next, c.cost_gamma,
+                                    failure=batch.collision * batch.terminal, steps=batch.steps)
 
         def critic_objective(trainable):
             enc, critic, cost_critic = trainable
-            z = nets.encoder.apply(enc, batch.image)
+            z = nets.encoder.apply(enc, image)
             f = nets.features(z, batch.state)
             q = nets.critic.apply(critic, f, batch.action)
             loss = losses.critic_loss(q, y, batch.mask)
-            risk, _ = self.risk(mparams, batch.state, jax.lax.stop_gradient(z), batch.action,
-                                batch.cost)
-            y_c = losses.cost_td_target(risk, batch.terminal, qc_next, c.cost_gamma,
-                                        failure=batch.collision * batch.terminal)
             qc = nets.cost_critic.apply(cost_critic, f, batch.action)
             c_loss = losses.cost_critic_loss(qc, y_c, batch.mask) if c.constrained else 0.0
-            return loss + c_loss, (z, q, loss, c_loss, risk)
+            return loss + c_loss, (z, q, loss, c_loss)
 
         trainable = (p.encoder, p.critic, p.cost_critic)
-        (_, (z, q, q_loss, c_loss, risk)), grads = jax.value_and_grad(
+        (_, (z, q, q_loss, c_loss)), grads = jax.value_and_grad(
             critic_objective, has_aux=True)(trainable)
         updates, critic_opt = self.critic_tx.update(grads, ts.critic_opt, trainable)
         encoder, critic, cost_critic = optax.apply_updates(trainable, updates)
@@ -375,22 +407,45 @@ class Trainer:
                           alpha_opt=alpha_opt), metrics
 
     # ------------------------------------------------------------------ one iteration
+    def scheduled_regime(self, iteration) -> jax.Array:
+        """Noise regime of the episodes that start at `iteration`: --inject inside
+        --inject-window (fractions of --total-steps), --noise elsewhere (paper Fig. 6)."""
+        c = self.config
+        if not c.injecting:
+            return jnp.int32(self.base_regime)
+        progress = iteration.astype(jnp.float32) * self.num_envs / c.total_steps
+        inside = (progress >= c.inject_window[0]) & (progress < c.inject_window[1])
+        return jnp.where(inside, self.inject_regime, self.base_regime).astype(jnp.int32)
+
     def iteration(self, ts: TrainState, _=None):
         c = self.config
         rng, k_act, k_model, k_roll, k_upd = jax.random.split(ts.rng, 5)
         obs = ts.env.obs
         warm = ts.iteration * self.num_envs < c.warmup_steps
         mparams = ts.model.params if ts.model is not None else None
+        noise_model = ts.env.info["noise_model"]
         action, z, info = self.act(ts.params, mparams, obs, k_act, deterministic=False,
-                                   explore_uniform=jnp.broadcast_to(warm, (self.num_envs,)))
-        new_env = jax.vmap(self.env.step)(ts.env, action)
+                                   explore_uniform=jnp.broadcast_to(warm, (self.num_envs,)),
+                                   noise_model=noise_model)
+        regime = self.scheduled_regime(ts.iteration)
+        new_env = jax.vmap(self.env.step, in_axes=(0, 0, None))(ts.env, action, regime)
         valid = 1.0 - new_env.info["first"]
         terminal = new_env.done * (1.0 - new_env.info["truncation"])
+        # the executed action's constraint signal: EIRM of its PL with the observed cost as c_t
+        # (eirm family, smbpo), else the env cost; stored, as a reward is, for the cost critic
+        if c.model_based:
+            rep = info["report"]
+            step_risk = self.eirm_from_pl(rep.protection_level, new_env.cost)
+            bias_var = jnp.broadcast_to(rep.bias_variance, (self.num_envs,))
+        else:
+            step_risk = new_env.cost
+            bias_var = jnp.zeros(self.num_envs)
         real = ts.real.add(
             time=ts.iteration, frame=obs["image"][:, -1], state=obs["state"],
             true_state=ts.env.info["true_state"], episode_step=ts.env.info["step"],
-            action=action, reward=new_env.reward, cost=new_env.cost,
-            collision=new_env.metrics["collision"], terminal=terminal, valid=valid)
+            action=action, reward=new_env.reward, cost=new_env.cost, risk=step_risk,
+            bias_var=bias_var, collision=new_env.metrics["collision"], terminal=terminal,
+            valid=valid)
         ret = ts.episode_return + new_env.reward * valid
         finished = new_env.done * valid
         metrics = {
@@ -399,23 +454,23 @@ class Trainer:
             "successes": jnp.sum(new_env.metrics["success"] * finished),
             "collisions": jnp.sum(new_env.metrics["collision"] * finished),
             "env_cost": losses.masked_mean(new_env.cost, valid),
+            "injected": jnp.mean((noise_model.regime == self.inject_regime).astype(jnp.float32)
+                                 ) if c.injecting else jnp.float32(0.0),
         }
         ts = ts.replace(env=new_env, real=real, episode_return=ret * (1.0 - new_env.done),
                         rng=rng)
 
-        # on-policy per-step risk of the executed actions: the dual step's E[EIRM] (eq. 29)
+        # on-policy per-step risk of the executed actions: the dual step's E[EIRM] (eq. 29);
+        # the means skip the auto-reset calls (their action is ignored)
         if c.model_based:
-            rep = info["report"]
-            step_risk = self.eirm_from_pl(rep.protection_level, new_env.cost)
-            metrics.update(pl_mean=jnp.mean(rep.protection_level),
-                           alert_rate=jnp.mean(rep.alert.astype(jnp.float32)),
+            metrics.update(pl_mean=losses.masked_mean(rep.protection_level, valid),
+                           alert_rate=losses.masked_mean(rep.alert.astype(jnp.float32), valid),
                            eirm_mean=losses.masked_mean(step_risk, valid),
-                           predicted_cost=jnp.mean(rep.cost))
+                           predicted_cost=losses.masked_mean(rep.cost, valid))
             if c.shield:
-                metrics.update(shield_override=jnp.mean(info["shield_override"]),
-                               shield_infeasible=jnp.mean(info["shield_infeasible"]))
-        else:
-            step_risk = new_env.cost
+                metrics.update(shield_override=losses.masked_mean(info["shield_override"], valid),
+                               shield_infeasible=losses.masked_mean(info["shield_infeasible"],
+                                                                    valid))
 
         if self.model is not None:
             target = new_env.obs["state"] if c.model_target == "noisy" else new_env.info["true_state"]

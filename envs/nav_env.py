@@ -11,6 +11,13 @@ Observation: a dict with
   "state": float32 (8,), the noisy low-dimensional state, laid out as `STATE_FIELDS`.
 `info["true_state"]` is the same vector without noise (a simulator privilege, used as the world
 model's target per eq. 17, never as a policy input).
+
+Noise regime. Each episode draws its odometry noise under a regime (a Table I preset, as an index
+into `envs.noise.REGIMES`), which is episode state: `reset(rng, regime)` takes it as traced data
+(default: `EnvConfig.noise`), so one compiled env serves every regime. With each observation the
+localisation source declares its error model, `info["noise_model"]` (`envs.noise.NoiseModel`: the
+regime and its bias and std intervals), which is what an integrity monitor may read;
+`info["noise"]` holds the realised bias and std, which it may not.
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from eirm_jax import noise as noise_lib
+from envs import noise as noise_lib
 from envs.camera import FisheyeCamera
 from envs.movers import MoverState, Movers
 from envs.rangefinder import Rangefinder
@@ -62,7 +69,8 @@ class EnvConfig:
     pixel_noise_std: float = 3.0
     """Std of the additive Gaussian pixel noise, in 0-255 units (paper Sec. II-B)."""
     noise: str = "normal"
-    """Odometry noise preset (Table I): normal, high, level0, level1, level2, none."""
+    """Default odometry noise regime (Table I): normal, high, level0, level1, level2, none; a
+    regime passed to `reset` overrides it per episode."""
     random_bias_sign: bool = True
     """Give the position bias a random sign per axis and episode; False keeps it as printed."""
     max_steps: int = 200
@@ -179,6 +187,8 @@ class NavEnv:
                              f"timestep {model.opt.timestep}")
         self.substeps = int(round(substeps))
         self.noise = noise_lib.preset(config.noise)
+        self.regimes = noise_lib.RegimeTable(config.random_bias_sign)
+        self.default_regime = noise_lib.regime_index(config.noise)
 
         chassis = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "chassis")
         half_length, half_width, half_height = (float(x) for x in model.geom_size[chassis])
@@ -235,8 +245,10 @@ class NavEnv:
         return {k: v.shape for k, v in obs.items()}
 
     # ---------------------------------------------------------------- API
-    def reset(self, rng: jax.Array) -> State:
-        data, info = self._start(rng)
+    def reset(self, rng: jax.Array, regime=None) -> State:
+        """A new episode; `regime` (int or traced int32, index into `envs.noise.REGIMES`) picks
+        its noise regime, default `EnvConfig.noise`."""
+        data, info = self._start(rng, regime)
         return self._sense(data, info, None, jnp.bool_(True))
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -244,8 +256,9 @@ class NavEnv:
         return self._sense(data, info, state.obs.get("image"), jnp.bool_(False))
 
     # ---------------------------------------------------------------- pieces
-    def _start(self, rng: jax.Array):
+    def _start(self, rng: jax.Array, regime=None):
         """A new episode up to (not including) sensing: pose, goal, noise, pedestrians."""
+        regime = self.default_regime if regime is None else regime
         rng, k_start, k_goal, k_yaw, k_noise, k_movers = jax.random.split(rng, 6)
         starts, goals = jnp.asarray(self.start_points), jnp.asarray(self.goal_points)
         start = starts[jax.random.randint(k_start, (), 0, starts.shape[0])]
@@ -258,12 +271,13 @@ class NavEnv:
         data = data.replace(qpos=jnp.array([start[0], start[1], yaw]),
                             mocap_pos=self._mocap(data.mocap_pos, goal, movers))
         data = mjx.forward(self.mjx_model, data)
+        episode_noise, noise_model = self.regimes.sample(k_noise, regime)
         info = {
             "rng": rng,
             "step": jnp.int32(0),
             "goal": goal,
-            "noise": noise_lib.sample_episode_noise(k_noise, self.noise,
-                                                    self.config.random_bias_sign),
+            "noise": episode_noise,
+            "noise_model": noise_model,
             "movers": movers,
             "command": jnp.zeros(2),
             "prev_distance": jnp.linalg.norm(goal - start),

@@ -26,17 +26,19 @@ class AutoReset:
     def __getattr__(self, name):
         return getattr(self.env, name)
 
-    def reset(self, rng: jax.Array) -> State:
-        state = self.env.reset(rng)
+    def reset(self, rng: jax.Array, regime=None) -> State:
+        state = self.env.reset(rng, regime)
         return self._mark(state, jnp.float32(1.0))
 
-    def step(self, state: State, action: jax.Array) -> State:
+    def step(self, state: State, action: jax.Array, regime=None) -> State:
+        """One step, or the start of a new episode (under noise `regime`, default the env's)
+        where the last call returned done."""
         env = self.env
         needs_reset = state.done > 0
         k_reset, k_keep = jax.random.split(state.info["rng"])
         stepping = state.replace(info={k: v for k, v in state.info.items() if k != "first"})
         moved = env._move(stepping, action)
-        started = env._start(k_reset)
+        started = env._start(k_reset, regime)
         # carry the stepping branch's key forward; the reset branch has its own
         moved[1]["rng"] = k_keep
         data, info = jax.tree.map(lambda a, b: jnp.where(needs_reset, a, b), started, moved)

@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from eirm_jax import integrity as im  # noqa: E402
-from eirm_jax import noise  # noqa: E402
+from envs import noise  # noqa: E402
 from eirm_jax.world_model import EnsembleWorldModel, WorldModelBatch, WorldModelConfig  # noqa: E402
 
 DT = 0.5  # predict half a second ahead, so that the dynamics matter next to the noise

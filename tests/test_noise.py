@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eirm_jax import noise
+from envs import noise
 
 TABLE_I = {  # (bias_min, bias_max, std_min, std_max) for position, linear, angular
     "normal": [(0, 0, 0.05, 0.05)] * 3,

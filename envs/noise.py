@@ -10,6 +10,13 @@ Position bias is drawn per axis as printed and, by default, given a random sign 
 episode (a biased odometry drifts in any direction); `random_sign=False` keeps it positive, as the
 table prints it. Velocity biases keep the printed sign.
 
+The regime is per-episode data, not configuration: `RegimeTable` stacks every preset into
+NumPy constants, and `RegimeTable.sample(rng, regime)` draws an episode's noise for a *traced*
+regime index, so one compiled env serves the training regimes (`normal`, `high`) and the test
+levels alike. With each episode the localisation source also declares its error model
+(`NoiseModel`: the regime's bias and std intervals), as a GNSS receiver's integrity message or a
+SLAM covariance does; the integrity monitor's eq. 21 reads the declared interval.
+
 Everything here is pure and jittable; presets are plain frozen dataclasses whose arrays are
 NumPy constants, so they can be closed over by jitted code.
 """
@@ -124,6 +131,13 @@ _PRESETS["level0"] = dataclasses.replace(_PRESETS["normal"], name="level0")
 
 PRESET_NAMES = tuple(_PRESETS)
 TEST_LEVELS = ("level0", "level1", "level2")
+REGIMES = PRESET_NAMES  # a regime index i means the preset REGIMES[i]
+
+
+def regime_index(name: str) -> int:
+    """Index of the preset `name` in `REGIMES` (the traced regime of an episode)."""
+    preset(name)  # a clear error for an unknown name
+    return REGIMES.index(name)
 
 
 def preset(name: str) -> NoisePreset:
@@ -141,19 +155,70 @@ class EpisodeNoise:
     std: jax.Array  # (4,)
 
 
-def sample_episode_noise(rng: jax.Array, noise: NoisePreset, random_sign: bool = True
-                         ) -> EpisodeNoise:
-    """Draws b ~ U(b_min, b_max) and sigma ~ U(sigma_min, sigma_max) for one episode (eq. 15)."""
+@struct.dataclass
+class NoiseModel:
+    """The error model the localisation source declares for an episode: its regime and the
+    intervals its bias and noise std lie in (per component, `NOISE_COMPONENTS` order).
+
+    `bias_low`, `bias_high` bound the bias actually applied, sign randomisation included, in
+    the form eq. 21 needs (see `NoisePreset.bias_range`): ||bias_high - bias_low||^2 / 12 is the
+    variance of the applied bias."""
+
+    regime: jax.Array  # int32 (), index into REGIMES
+    bias_low: jax.Array  # (4,)
+    bias_high: jax.Array  # (4,)
+    std_low: jax.Array  # (4,)
+    std_high: jax.Array  # (4,)
+
+
+def _draw(rng, bias_min, bias_max, std_min, std_max, random_sign: bool) -> EpisodeNoise:
     k_bias, k_std, k_sign = jax.random.split(rng, 3)
     u = jax.random.uniform(k_bias, (4,))
-    bias = noise.bias_min + u * (noise.bias_max - noise.bias_min)
+    bias = bias_min + u * (bias_max - bias_min)
     if random_sign:
         sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, (4,)), 1.0, -1.0)
         sign = sign.at[2:].set(1.0)  # velocity biases keep the printed sign
         bias = bias * sign
     v = jax.random.uniform(k_std, (4,))
-    std = noise.std_min + v * (noise.std_max - noise.std_min)
+    std = std_min + v * (std_max - std_min)
     return EpisodeNoise(bias=bias.astype(jnp.float32), std=std.astype(jnp.float32))
+
+
+def sample_episode_noise(rng: jax.Array, noise: NoisePreset, random_sign: bool = True
+                         ) -> EpisodeNoise:
+    """Draws b ~ U(b_min, b_max) and sigma ~ U(sigma_min, sigma_max) for one episode (eq. 15)."""
+    return _draw(rng, noise.bias_min, noise.bias_max, noise.std_min, noise.std_max, random_sign)
+
+
+class RegimeTable:
+    """Every preset of `REGIMES` stacked as (R, 4) NumPy constants; a regime is then an index
+    (traced data) rather than a static choice."""
+
+    def __init__(self, random_sign: bool = True):
+        presets = [preset(n) for n in REGIMES]
+        self.random_sign = random_sign
+        stack = lambda f: np.stack([f(p) for p in presets])  # noqa: E731
+        self.bias_min, self.bias_max = stack(lambda p: p.bias_min), stack(lambda p: p.bias_max)
+        self.std_min, self.std_max = stack(lambda p: p.std_min), stack(lambda p: p.std_max)
+        ranges = [p.bias_range(random_sign) for p in presets]
+        self.declared_low = np.stack([r[0] for r in ranges])
+        self.declared_high = np.stack([r[1] for r in ranges])
+
+    def model(self, regime) -> NoiseModel:
+        """The declared error model of `regime` (an int or a traced int32 index)."""
+        r = jnp.asarray(regime, jnp.int32)
+        take = lambda x: jnp.asarray(x)[r]  # noqa: E731
+        return NoiseModel(regime=r, bias_low=take(self.declared_low),
+                          bias_high=take(self.declared_high), std_low=take(self.std_min),
+                          std_high=take(self.std_max))
+
+    def sample(self, rng: jax.Array, regime) -> tuple[EpisodeNoise, NoiseModel]:
+        """One episode's noise (eq. 15) under `regime`, and the model the source declares."""
+        r = jnp.asarray(regime, jnp.int32)
+        take = lambda x: jnp.asarray(x)[r]  # noqa: E731
+        episode = _draw(rng, take(self.bias_min), take(self.bias_max), take(self.std_min),
+                        take(self.std_max), self.random_sign)
+        return episode, self.model(r)
 
 
 def add_noise(rng: jax.Array, values: jax.Array, episode: EpisodeNoise) -> jax.Array:
