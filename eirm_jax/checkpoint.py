@@ -7,6 +7,11 @@ ever sees finished checkpoints. The resolved config is saved as JSON beside them
 The state is stored as a flat dict keyed by each leaf's path. Orbax cannot store zero-size
 arrays (MJX's Data has several, e.g. `act` for a model without activations); those carry no
 values and are taken from the restoring run's own template.
+
+`save(..., skip=prefixes)` leaves out the leaves under those paths (the replay buffers, which at
+the paper's scale are gigabytes) and records them in the checkpoint's metadata: such a
+checkpoint restores everything else (an evaluation needs only the parameters) and
+`restore(..., need_all=True)`, a resumption, refuses it.
 """
 
 from __future__ import annotations
@@ -43,14 +48,29 @@ class Checkpointer:
     def latest_step(self) -> Optional[int]:
         return self.manager.latest_step()
 
-    def save(self, step: int, state: Any, meta: dict) -> None:
+    def save(self, step: int, state: Any, meta: dict, skip: tuple[str, ...] = ()) -> None:
+        """Writes `state` (less the leaves whose path starts with one of `skip`) and `meta`."""
+        packed = {k: v for k, v in _pack(state).items() if not k.startswith(tuple(skip))}
+        meta = dict(meta, skipped=list(skip))
         self.manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(_pack(state)), meta=ocp.args.JsonSave(meta)))
+            state=ocp.args.StandardSave(packed), meta=ocp.args.JsonSave(meta)))
         self.manager.wait_until_finished()
 
-    def restore(self, step: int, like: Any) -> tuple[Any, dict]:
-        """Restores into the structure, shapes and dtypes of `like` (a state or its eval_shape)."""
-        template = _pack(like)
+    def restore(self, step: int, like: Any, need_all: bool = False) -> tuple[Any, dict]:
+        """Restores into the structure, shapes and dtypes of `like` (a state or its eval_shape).
+        Leaves the checkpoint skipped keep `like`'s values, unless `need_all` refuses them."""
+        try:
+            meta = self.manager.restore(step, args=ocp.args.Composite(
+                meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:
+            raise CheckpointError(f"checkpoint {self.directory / str(step)} has no readable "
+                                  f"metadata ({type(e).__name__}); it is malformed") from None
+        skipped = tuple(meta.get("skipped", ()))
+        if need_all and skipped:
+            raise CheckpointError(
+                f"checkpoint {self.directory / str(step)} was written without {list(skipped)} "
+                "(--checkpoint-buffers False): it can be evaluated, not resumed")
+        template = {k: v for k, v in _pack(like).items() if not k.startswith(skipped)}
         abstract = {k: jax.ShapeDtypeStruct(np.shape(x), x.dtype) for k, x in template.items()}
         try:
             out = self.manager.restore(step, args=ocp.args.Composite(

@@ -75,9 +75,15 @@ class TrainConfig:
     eval_every: int = 0
     """Run a deterministic evaluation every this many env steps (0: only at the end)."""
     eval_episodes: int = 16
-    """Episodes per evaluation (run in parallel); 0 disables evaluation."""
+    """Episodes per evaluation and noise regime (run in parallel); 0 disables evaluation."""
+    eval_noise: str = "level0,level1,level2"
+    """Comma-separated noise regimes every evaluation tests (Table I; one compiled evaluator
+    serves them all)."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many chunks (and always at the end)."""
+    checkpoint_buffers: bool = True
+    """Store the replay buffers in checkpoints (needed to resume; gigabytes at the paper's
+    scale). False keeps parameters, optimiser and env states only: evaluable, not resumable."""
     out: Optional[str] = None
     """Output directory; default runs/<scene>-<algo>-s<seed>."""
     resume: bool = False
@@ -186,6 +192,10 @@ class TrainConfig:
             validate(self)
 
     @property
+    def eval_levels(self) -> tuple[str, ...]:
+        return tuple(v for v in self.eval_noise.split(",") if v)
+
+    @property
     def injecting(self) -> bool:
         return self.inject != "off"
 
@@ -257,6 +267,10 @@ def validate(c: TrainConfig) -> None:
     if (not isinstance(w, tuple) or len(w) != 2 or not all(isinstance(x, (int, float)) for x in w)
             or not 0 <= w[0] <= w[1] <= 1):
         _fail("inject_window", w, "two fractions 0 <= start <= end <= 1")
+    levels = [v for v in c.eval_noise.split(",") if v] if isinstance(c.eval_noise, str) else []
+    if not levels or any(v not in noise_lib.PRESET_NAMES for v in levels):
+        _fail("eval_noise", c.eval_noise,
+              "comma-separated regimes from " + ", ".join(noise_lib.PRESET_NAMES))
     if c.bias_source != "declared" and c.bias_source not in noise_lib.PRESET_NAMES:
         _fail("bias_source", c.bias_source, "declared, " + ", ".join(noise_lib.PRESET_NAMES))
     if not envs.scene_spec(c.scene).training and not c.train_on_held_out:

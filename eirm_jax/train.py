@@ -30,7 +30,10 @@ import numpy as np
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 # Fields that may differ between a run and its resumption.
-RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes"}
+RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes",
+             "eval_noise", "checkpoint_buffers"}
+# State leaves a checkpoint leaves out with --checkpoint-buffers False.
+BUFFERS = (".real", ".virtual")
 TIMING_KEYS = ("env_steps_per_s", "wall_s")
 
 
@@ -80,6 +83,7 @@ def chunk_rows(metrics: dict, step: int, seeds, config, wall: float) -> list[dic
             "beta": float(m["beta"][-1]),
             "eirm_mean": _mean(m["eirm_mean"]) if "eirm_mean" in m else None,
             "env_cost_rate": _mean(m["env_cost"]),
+            "injected_share": _mean(m["injected"]),
         }
         for key in sorted(m):
             if key.startswith("loss/") or key in ("alpha", "entropy", "q_mean", "risk_batch_mean"):
@@ -104,7 +108,11 @@ def check_finite(metrics: dict, first_step: int, num_envs: int) -> None:
                 "; stopping (the last good checkpoint is kept)")
 
 
-def plot_curves(rows: list[dict], path: pathlib.Path, title: str) -> None:
+def plot_curves(rows: list[dict], path: pathlib.Path, title: str,
+                window: Optional[tuple[float, float]] = None) -> None:
+    """Reward, SR, CR and PL against AL over env steps: the mean over seeds with a band from the
+    lowest to the highest seed; `window` (env steps) shades the noise injection interval, as in
+    the paper's Fig. 6."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -112,19 +120,30 @@ def plot_curves(rows: list[dict], path: pathlib.Path, title: str) -> None:
 
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
     panels = [("episode_reward", "mean episode reward"), ("success_rate", "success rate"),
-              ("collision_rate", "collision rate"), ("pl_mean", "PL (m)")]
+              ("collision_rate", "collision rate"), ("pl_mean", "PL (m) against AL")]
     seeds = sorted({r["seed"] for r in rows})
     for ax, (key, label) in zip(axes, panels):
+        curves = []
         for seed in seeds:
             pts = [(r["step"], r[key]) for r in rows if r["seed"] == seed and r[key] is not None]
             if not pts:
                 continue
             x, y = np.array(pts).T
             w = max(1, len(y) // 20)
-            smooth = np.convolve(y, np.ones(w) / w, mode="valid")
-            ax.plot(x[w - 1:], smooth, label=f"seed {seed}")
+            curves.append((x[w - 1:], np.convolve(y, np.ones(w) / w, mode="valid")))
+        if curves:
+            n = min(len(c[1]) for c in curves)
+            x = curves[0][0][-n:]
+            ys = np.stack([c[1][-n:] for c in curves])
+            ax.plot(x, ys.mean(0), label=f"mean of {len(curves)} seed(s)")
+            if len(curves) > 1:
+                ax.fill_between(x, ys.min(0), ys.max(0), alpha=0.25, label="seed range")
         if key == "pl_mean" and rows:
             ax.axhline(rows[0]["alert_limit"], color="red", ls="--", label="AL")
+            if curves:
+                ax.set_yscale("log")
+        if window is not None and window[1] > window[0]:
+            ax.axvspan(*window, color="orange", alpha=0.15, label="noise injection")
         ax.set_xlabel("env steps")
         ax.set_title(label, fontsize=10)
         ax.legend(fontsize=7)
@@ -214,7 +233,7 @@ def run(config, log=print) -> dict:
         latest = checkpointer.latest_step()
         if latest is None:
             raise CheckpointError(f"--resume: no checkpoint in {ckpt_dir}")
-        state, meta = checkpointer.restore(latest, state)
+        state, meta = checkpointer.restore(latest, state, need_all=True)
         chunk_index = int(meta["chunk"])
         if metrics_path.exists():  # drop rows logged after the checkpoint
             kept = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
@@ -233,7 +252,8 @@ def run(config, log=print) -> dict:
             return None
         if evaluator is None:
             evaluator = make_evaluator(trainer, config.eval_episodes)[0]
-        results = evaluate_seeds(evaluator, state, seeds, step, config.noise)
+        results = [r for noise in config.eval_levels
+                   for r in evaluate_seeds(evaluator, state, seeds, step, noise)]
         with open(eval_path, "a") as f:
             f.write("".join(json.dumps(r) + "\n" for r in results))
         return results
@@ -261,14 +281,19 @@ def run(config, log=print) -> dict:
         _progress(step, total_chunks * steps_per_chunk, new_rows[0]["env_steps_per_s"],
                   new_rows[0], tty)
         if chunk_index % config.checkpoint_every == 0 or chunk_index == total_chunks:
-            checkpointer.save(chunk_index, state, {"chunk": chunk_index, "step": step})
+            checkpointer.save(chunk_index, state, {"chunk": chunk_index, "step": step},
+                              skip=() if config.checkpoint_buffers else BUFFERS)
         if config.eval_every and step - last_eval >= config.eval_every and chunk_index < total_chunks:
             evaluate(step)
             last_eval = step
     final_eval = evaluate(total_chunks * steps_per_chunk)
     checkpointer.close()
     if rows:
-        plot_curves(rows, out / "training_curves.png", f"{config.algo} on {config.scene}")
+        window = (tuple(f * config.total_steps for f in config.inject_window)
+                  if config.injecting else None)
+        plot_curves(rows, out / "training_curves.png",
+                    f"{config.algo} on {config.scene}, {config.noise} noise"
+                    + (f", {config.inject} injected" if window else ""), window)
     summary = {"out": str(out), "chunks": chunk_index, "rows": len(rows), "metrics": rows,
                "chunk_compilations": chunk._cache_size(),
                "first_chunk_s": compile_s, "total_s": time.perf_counter() - t0,

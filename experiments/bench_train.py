@@ -26,19 +26,19 @@ from eirm_jax.trainer import Trainer  # noqa: E402
 
 
 def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None,
-          encoder_dtype="float32"):
+          encoder_dtype="float32", batch_size=None, seeds=1, n_step=3):
     cfg, _ = resolve(TrainConfig(
-        scene=scene, algo=algo, noise="high", num_envs=num_envs, image_height=height,
+        scene=scene, algo=algo, noise="normal", num_envs=num_envs, image_height=height,
         image_width=width, iterations_per_chunk=iterations,
         updates_per_iteration=max(1, int(round(num_envs * utd))), warmup_steps=0,
         encoder_dtype=encoder_dtype, total_steps=iterations * num_envs * chunks,
-        out="/tmp/bench_train"), jax.default_backend())
+        batch_size=batch_size, n_step=n_step, out="/tmp/bench_train"), jax.default_backend())
     trainer = Trainer(cfg)
     t0 = time.perf_counter()
-    if devices:  # sharded over a ("data",) mesh of that many devices (eirm_jax.train.build)
+    if devices or seeds > 1:  # sharded over a mesh (eirm_jax.train.build); seeds vmapped
         from eirm_jax.train import build
 
-        init, chunk_fn, keys, _ = build(trainer, (0,), devices)
+        init, chunk_fn, keys, _ = build(trainer, tuple(range(seeds)), devices)
         state = jax.block_until_ready(init(keys))
     else:
         chunk_fn = jax.jit(trainer.chunk, donate_argnums=0)
@@ -57,22 +57,30 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
         times.append(time.perf_counter() - t0)
     t = statistics.median(times)
     loss = float(np.asarray(m["loss/critic"]).mean())
-    row = dict(algo=algo, num_envs=num_envs, height=height, width=width,
+    row = dict(algo=algo, num_envs=num_envs, height=height, width=width, seeds=seeds,
+               batch_size=cfg.batch_size, n_step=cfg.n_step,
                updates_per_iteration=cfg.updates_per_iteration, iterations=iterations,
                chunk_seconds=t, env_steps_per_s=iterations * num_envs / t,
                updates_per_s=iterations * cfg.updates_per_iteration / t,
+               gradient_samples_per_s=iterations * cfg.updates_per_iteration * cfg.batch_size
+               * seeds / t,
                compile_chunk_s=t_compile, init_s=t_init, critic_loss_finite=bool(np.isfinite(loss)),
                devices=devices or 1, encoder_dtype=encoder_dtype,
                device=jax.devices()[0].device_kind)
     # acting latency at batch 1: encoder, policy, monitor, shield (as deployed)
-    obs = jax.tree.map(lambda x: x[:1], state.env.obs)
-    mp = state.model.params if state.model is not None else None
-    act = jax.jit(lambda p, m, o, k: trainer.act(p, m, o, k, deterministic=True)[0])
-    jax.block_until_ready(act(state.params, mp, obs, jax.random.PRNGKey(0)))
+    one = (lambda x: x[0, :1]) if seeds > 1 else (lambda x: x[:1])  # noqa: E731
+    first = (lambda x: x[0]) if seeds > 1 else (lambda x: x)  # noqa: E731
+    obs = jax.tree.map(one, state.env.obs)
+    nm = jax.tree.map(one, state.env.info["noise_model"])
+    params = jax.tree.map(first, state.params)
+    mp = jax.tree.map(first, state.model.params) if state.model is not None else None
+    act = jax.jit(lambda p, m, o, n, k: trainer.act(p, m, o, k, deterministic=True,
+                                                    noise_model=n)[0])
+    jax.block_until_ready(act(params, mp, obs, nm, jax.random.PRNGKey(0)))
     lat = []
     for i in range(200):
         t0 = time.perf_counter()
-        jax.block_until_ready(act(state.params, mp, obs, jax.random.PRNGKey(i)))
+        jax.block_until_ready(act(params, mp, obs, nm, jax.random.PRNGKey(i)))
         lat.append(time.perf_counter() - t0)
     row["act_latency_ms"] = 1e3 * statistics.median(lat)
     row["ct_per_episode_s"] = 200 * statistics.median(lat)
@@ -121,6 +129,8 @@ def main(argv=None):
     p.add_argument("--utd", default="1", help="updates per env step (comma-separated list)")
     p.add_argument("--encoder-dtype", default="float32",
                    help="encoder compute dtype(s), comma-separated: float32, bfloat16")
+    p.add_argument("--batch-size", default="256", help="comma-separated batch sizes")
+    p.add_argument("--seeds", default="1", help="comma-separated seed counts (vmapped)")
     p.add_argument("--json", default=None)
     p.add_argument("--devices", type=int, default=None,
                    help="shard over this many devices (multi-GPU scaling); default: unsharded")
@@ -140,20 +150,25 @@ def main(argv=None):
         for n in [int(x) for x in args.num_envs.split(",")]:
             for dtype in args.encoder_dtype.split(","):
                 for utd in [float(u) for u in args.utd.split(",")]:
-                    row = bench(algo, n, args.iterations, args.chunks, args.height, args.width,
-                                args.scene, utd, args.devices, dtype)
-                    rows.append(row)
-                    print(json.dumps(row), flush=True)
-                    if args.json:
-                        with open(args.json, "w") as f:
-                            json.dump(rows, f, indent=1)
-    print("\n| algo | envs | encoder | updates/iter | env steps/s | updates/s | compile (s) "
-          "| act latency |")
-    print("|---|---|---|---|---|---|---|---|")
+                    for batch in [int(b) for b in args.batch_size.split(",")]:
+                        for seeds in [int(k) for k in args.seeds.split(",")]:
+                            row = bench(algo, n, args.iterations, args.chunks, args.height,
+                                        args.width, args.scene, utd, args.devices, dtype, batch,
+                                        seeds)
+                            rows.append(row)
+                            print(json.dumps(row), flush=True)
+                            if args.json:
+                                with open(args.json, "w") as f:
+                                    json.dump(rows, f, indent=1)
+    print("\n| algo | envs | HxW | encoder | seeds | batch | updates/iter | env steps/s "
+          "| updates/s | gradient samples/s | compile (s) | act latency |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['algo']} | {r['num_envs']} | {r['encoder_dtype']} | "
+        print(f"| {r['algo']} | {r['num_envs']} | {r['height']}x{r['width']} | "
+              f"{r['encoder_dtype']} | {r['seeds']} | {r['batch_size']} | "
               f"{r['updates_per_iteration']} | "
               f"{r['env_steps_per_s']:,.0f} | {r['updates_per_s']:,.0f} | "
+              f"{r['gradient_samples_per_s']:,.0f} | "
               f"{r['compile_chunk_s']:.0f} | {r['act_latency_ms']:.2f} ms |")
     print(f"device: {rows[0]['device']}")
 
