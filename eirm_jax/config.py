@@ -88,6 +88,9 @@ class TrainConfig:
     """Output directory; default runs/<scene>-<algo>-s<seed>."""
     resume: bool = False
     """Continue from the latest checkpoint in --out."""
+    time_limit_s: Optional[float] = None
+    """Stop training after the chunk in which this many seconds of the training loop have
+    passed, then evaluate and checkpoint as at the end (a wall-clock budget)."""
     devices: Optional[int] = None
     """Devices to shard environments and batches over (default: all of jax.devices())."""
 
@@ -323,6 +326,8 @@ def validate(c: TrainConfig) -> None:
             _fail("real_ratio", c.real_ratio, "< 1 with --algo mbpo (it trains on model rollouts)")
     if not 0 < c.eta < 1:
         _fail("eta", c.eta, "0 < eta < 1")
+    if c.time_limit_s is not None and not c.time_limit_s > 0:
+        _fail("time_limit_s", c.time_limit_s, "> 0")
     if c.alert_limit is not None and not c.alert_limit > 0:
         _fail("alert_limit", c.alert_limit, "> 0")
     if not 0 <= c.epsilon <= 1:

@@ -31,7 +31,7 @@ EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 # Fields that may differ between a run and its resumption.
 RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes",
-             "eval_noise", "checkpoint_buffers"}
+             "eval_noise", "checkpoint_buffers", "time_limit_s"}
 # State leaves a checkpoint leaves out with --checkpoint-buffers False.
 BUFFERS = (".real", ".virtual")
 TIMING_KEYS = ("env_steps_per_s", "wall_s")
@@ -261,6 +261,7 @@ def run(config, log=print) -> dict:
     tty = sys.stderr.isatty()
     compile_s = None
     last_eval = chunk_index * steps_per_chunk
+    t_loop = time.perf_counter()
     while chunk_index < total_chunks:
         t_chunk = time.perf_counter()
         state, metrics = chunk(state)
@@ -280,6 +281,11 @@ def run(config, log=print) -> dict:
             f.write("".join(json.dumps(r) + "\n" for r in new_rows))
         _progress(step, total_chunks * steps_per_chunk, new_rows[0]["env_steps_per_s"],
                   new_rows[0], tty)
+        if (config.time_limit_s is not None and chunk_index < total_chunks
+                and time.perf_counter() - t_loop >= config.time_limit_s):
+            log(f"--time-limit-s={config.time_limit_s:g} reached after {step:,} of "
+                f"{config.total_steps:,} env steps: evaluating and checkpointing here")
+            total_chunks = chunk_index
         if chunk_index % config.checkpoint_every == 0 or chunk_index == total_chunks:
             checkpointer.save(chunk_index, state, {"chunk": chunk_index, "step": step},
                               skip=() if config.checkpoint_buffers else BUFFERS)
@@ -295,6 +301,7 @@ def run(config, log=print) -> dict:
                     f"{config.algo} on {config.scene}, {config.noise} noise"
                     + (f", {config.inject} injected" if window else ""), window)
     summary = {"out": str(out), "chunks": chunk_index, "rows": len(rows), "metrics": rows,
+               "train_loop_s": time.perf_counter() - t_loop,
                "chunk_compilations": chunk._cache_size(),
                "first_chunk_s": compile_s, "total_s": time.perf_counter() - t0,
                "final_eval": final_eval}

@@ -243,3 +243,35 @@ def test_config_validation():
         WorldModelConfig(ensemble_size=1)
     with pytest.raises(ValueError, match="target='future'"):
         WorldModelConfig(target="future")
+
+
+def test_declared_noise_model_moves_the_protection_level(trained):
+    """A fitted model under the Normal regime's declared interval gives PL below AL (its noise
+    about 2 x 0.1^2 plus a small epistemic part); the same model under level 2's declared
+    interval (a 2 m bias per axis) raises the alert everywhere."""
+    from envs import noise as noise_lib
+
+    model, ts, _ = trained
+    table = noise_lib.RegimeTable(random_sign=True)
+    pos = noise_lib.POSITION
+    rng = np.random.default_rng(5)
+    s, a, _, _ = _toy_data(rng, 500)
+    z = np.zeros((len(s), L), np.float32)
+
+    def report(name):
+        nm = table.model(noise_lib.regime_index(name))
+        bias = im.bias_variance(nm.bias_low[pos], nm.bias_high[pos])
+        return bias, im.monitor(model, ts.params, s, z, a, bias_var=bias, alert_limit=0.5)
+
+    bias, normal = report("normal")
+    assert float(bias) == 0.0  # Table I: no bias under Normal
+    pl = np.asarray(normal.protection_level)
+    expected = 1.959964 * np.sqrt(2 * NOISE_STD ** 2)  # the noise term alone
+    assert np.all(pl < 0.5) and 0.9 * expected < np.median(pl) < 1.5 * expected
+    assert not np.asarray(normal.alert).any()
+    bias, level2 = report("level2")
+    np.testing.assert_allclose(float(bias), 2 * 2.0 ** 2, rtol=1e-5)  # E[b^2] of +-2 m, two axes
+    assert np.all(np.asarray(level2.protection_level) > 0.5) and np.asarray(level2.alert).all()
+    # the risk follows: P(|e| > AL) is about 0 under Normal and about 1 under level 2
+    np.testing.assert_allclose(normal.eirm, 0.8 * np.asarray(normal.cost), atol=1e-3)
+    assert np.all(np.asarray(level2.eirm) >= 0.2 * 0.8 + 0.8 * np.asarray(level2.cost) - 1e-6)

@@ -15,7 +15,9 @@ def _installed_outside_checkout() -> bool:
     code = "import envs, pathlib, sys; print(pathlib.Path(envs.__file__).resolve())"
     out = subprocess.run([sys.executable, "-c", code], cwd="/", capture_output=True, text=True,
                          env={**os.environ, "PYTHONPATH": ""})
-    return out.returncode == 0 and not out.stdout.strip().startswith(str(REPO))
+    # the last line: mujoco-mjx prints its optional-backend probe ("Failed to import warp") first
+    last = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
+    return out.returncode == 0 and not last.startswith(str(REPO))
 
 
 @pytest.mark.skipif(not _installed_outside_checkout(),

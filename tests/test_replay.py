@@ -1,8 +1,10 @@
-"""Replay buffers: frame stacks rebuilt from single frames match the env's stacks."""
+"""Replay buffers: frame stacks rebuilt from single frames match the env's stacks; n-step samples
+match a plain-Python reference over episode ends and truncations."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from eirm_jax.replay import RealBuffer, VirtualBuffer
 
@@ -27,6 +29,7 @@ def _simulate(rng, steps):
                       state=jnp.full((E, S), t, jnp.float32), true_state=jnp.zeros((E, S)),
                       episode_step=jnp.asarray(ep_step), action=jnp.zeros((E, A)),
                       reward=jnp.full((E,), t, jnp.float32), cost=jnp.zeros(E),
+                      risk=jnp.zeros(E), bias_var=jnp.zeros(E),
                       collision=jnp.zeros(E), terminal=jnp.zeros(E),
                       valid=jnp.asarray(1.0 - done_next.astype(np.float32)))
         # the step after done is a reset call: next observation starts a new episode
@@ -73,7 +76,8 @@ def test_grouped_sampling_draws_each_group_from_its_envs():
                         state=jnp.tile(jnp.arange(6.0)[:, None], (1, S)) + 100 * t,
                         true_state=jnp.zeros((6, S)), episode_step=jnp.full(6, t, jnp.int32),
                         action=jnp.zeros((6, A)), reward=jnp.zeros(6), cost=jnp.zeros(6),
-                        collision=jnp.zeros(6), terminal=jnp.zeros(6), valid=jnp.ones(6))
+                        risk=jnp.zeros(6), bias_var=jnp.zeros(6), collision=jnp.zeros(6),
+                        terminal=jnp.zeros(6), valid=jnp.ones(6))
     row, env, mask = buf6.sample_index(jax.random.PRNGKey(0), 3, 40)
     tr = buf6.gather_grouped(3, row, env, mask)
     global_env = (np.arange(3)[:, None] * 2 + np.asarray(env)).reshape(-1)
@@ -93,10 +97,73 @@ def test_virtual_buffer_masks_overwritten_sources():
     vb = vb.add(row=rows, env=jnp.array([[0, 1]]), time=jnp.array([[now - 2, now - 9]]),
                 state=g(jnp.zeros((2, S))), true_state=g(jnp.zeros((2, S))),
                 action=g(jnp.zeros((2, A))), reward=g(jnp.array([1.0, 2.0])), cost=g(jnp.zeros(2)),
-                collision=g(jnp.zeros(2)), next_state=g(jnp.zeros((2, S))),
+                risk=g(jnp.zeros(2)), collision=g(jnp.zeros(2)), next_state=g(jnp.zeros((2, S))),
                 next_true_state=g(jnp.zeros((2, S))), terminal=g(jnp.zeros(2)))
     tr = vb.sample(jax.random.PRNGKey(0), 400, buf, now)
     reward, mask = np.asarray(tr.reward), np.asarray(tr.mask)
     assert set(np.unique(reward)) == {1.0, 2.0}  # only the two written entries are drawn
     assert np.all(mask[reward == 1.0] == 1) and np.all(mask[reward == 2.0] == 0)
     assert np.all(np.asarray(tr.virtual) == 1)
+
+
+def test_n_step_samples_match_a_python_reference():
+    """Random episodes with successes, collisions and truncations: reward and risk sums, the
+    number of steps, the terminal flag and the bootstrap observation of every sampleable row
+    agree with a loop over the same rows written out by hand."""
+    rng = np.random.default_rng(4)
+    rows, envs, steps, n = 12, 2, 30, 3
+    gamma, cost_gamma = 0.9, 0.8
+    buf = RealBuffer.create(rows, envs, H, W, S, A)
+    log = []  # per time: reward, risk, terminal, collision, valid, episode step
+    ep = np.zeros(envs, np.int32)
+    pending_reset = np.zeros(envs, bool)
+    for t in range(steps):
+        valid = ~pending_reset  # a row after done is the auto-reset call
+        outcome = rng.random(envs)
+        collision = valid & (outcome < 0.1)
+        success = valid & (outcome >= 0.1) & (outcome < 0.2)
+        truncated = valid & ~collision & ~success & (ep >= 5)
+        terminal = collision | success
+        reward, risk = rng.normal(size=envs), rng.random(envs)
+        log.append(dict(reward=reward, risk=risk, terminal=terminal, collision=collision,
+                        valid=valid, ep=ep.copy()))
+        buf = buf.add(time=t, frame=jnp.zeros((envs, H, W, 3), jnp.uint8),
+                      state=jnp.full((envs, S), t, jnp.float32), true_state=jnp.zeros((envs, S)),
+                      episode_step=jnp.asarray(ep), action=jnp.zeros((envs, A)),
+                      reward=jnp.asarray(reward, jnp.float32), cost=jnp.zeros(envs),
+                      risk=jnp.asarray(risk, jnp.float32), bias_var=jnp.zeros(envs),
+                      collision=jnp.asarray(collision, jnp.float32),
+                      terminal=jnp.asarray(terminal, jnp.float32),
+                      valid=jnp.asarray(valid, jnp.float32))
+        done = terminal | truncated
+        ep = np.where(pending_reset, 0, ep + 1)
+        pending_reset = done
+    checked = 0
+    for age in range(n, int(buf.max_age()) + 1):
+        t = steps - 1 - age
+        for e in range(envs):
+            tr = buf.gather(jnp.array([t % rows]), jnp.array([e]), jnp.ones(1), n, gamma,
+                            cost_gamma)
+            if not log[t]["valid"][e]:
+                assert float(tr.mask[0]) == 0
+                continue
+            ret = risk = 0.0
+            used, term, coll = 0, False, False
+            for j in range(n):
+                row = log[t + j]
+                if j > 0 and not row["valid"][e]:
+                    break  # o_{t+j} is the last observation of a truncated episode
+                ret += gamma ** j * row["reward"][e]
+                risk += cost_gamma ** j * row["risk"][e]
+                used += 1
+                if row["terminal"][e]:
+                    term, coll = True, bool(row["collision"][e])
+                    break
+            assert float(tr.mask[0]) == 1
+            assert float(tr.steps[0]) == used
+            assert float(tr.reward[0]) == pytest.approx(ret, rel=1e-5, abs=1e-6)
+            assert float(tr.risk[0]) == pytest.approx(risk, rel=1e-5, abs=1e-6)
+            assert bool(tr.terminal[0]) == term and bool(tr.collision[0]) == coll
+            assert float(tr.next_state[0, 0]) == t + used  # the bootstrap observation's row
+            checked += 1
+    assert checked > 10

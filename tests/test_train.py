@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import envs
+from envs import noise as noise_lib
 from envs.scene import SceneSpec, xml_dir
 
 ASSETS = pathlib.Path(__file__).parent / "assets"
@@ -74,7 +75,8 @@ def test_learning_beats_random_policy(learned):
     cfg, _ = resolve(TrainConfig(algo="sac", total_steps=STEPS, **CONFIG), "cpu")
     trainer = Trainer(cfg)
     evaluate, _ = make_evaluator(trainer, 64, random_policy=True)
-    random_sr = summarize(evaluate(None, None, jax.random.PRNGKey(1))[0])["success_rate"]
+    regime = noise_lib.regime_index("normal")
+    random_sr = summarize(evaluate(None, None, jax.random.PRNGKey(1), regime)[0])["success_rate"]
     for algo in ("sac", "eirm"):
         final = learned[algo]["final_eval"][0]
         assert final["success_rate"] >= random_sr + 0.3, (algo, final, random_sr)

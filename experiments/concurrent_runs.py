@@ -1,0 +1,115 @@
+"""Several training runs at once on one accelerator, then their tests, packed for the trip home.
+
+    python experiments/concurrent_runs.py --out $OUT/runs --deadline-s 560 \
+        --job "eirm::--algo eirm --seeds 0,1,2 --total-steps 96000" \
+        --job "sac::--algo sac --seeds 0,1,2 --total-steps 96000" \
+        [--maze-episodes 20] [--common "--scene office --eval-episodes 100"]
+
+Each job is `NAME::FLAGS` for `python -m eirm_jax.train` (its --out is OUT/NAME); the jobs share
+the GPU (XLA_PYTHON_CLIENT_MEM_FRACTION = 0.9 / jobs each, no preallocation beyond it). After
+training, each run's checkpoint is tested zero-shot in the maze (`python -m eirm_jax.evaluate
+--scenes maze`). Every run directory, less its checkpoints, goes into OUT.tar.gz, which is
+rewritten after each stage, so a call cut short still brings back what finished. A job still
+running at --deadline-s is stopped (SIGINT, then SIGKILL).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import shlex
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+
+T0 = time.time()
+
+
+def pack(out: pathlib.Path) -> None:
+    tmp = out.with_name(out.name + ".tar.gz.tmp")
+    with tarfile.open(tmp, "w:gz") as tar:
+        for path in sorted(out.rglob("*")):
+            if path.is_file() and "checkpoints" not in path.parts:
+                tar.add(path, arcname=str(path.relative_to(out.parent)))
+    os.replace(tmp, out.with_name(out.name + ".tar.gz"))
+
+
+def launch(cmds: dict[str, list[str]], out: pathlib.Path, env: dict, deadline: float,
+           suffix: str) -> dict[str, int]:
+    procs = {}
+    for name, cmd in cmds.items():
+        log = open(out / f"{name}{suffix}.log", "w")
+        log.write("$ " + shlex.join(cmd) + "\n")
+        log.flush()
+        procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    codes = {}
+    while procs:
+        for name, p in list(procs.items()):
+            if p.poll() is not None:
+                codes[name] = p.returncode
+                del procs[name]
+                print(f"[{time.time() - T0:6.0f} s] {name}{suffix} exited {p.returncode}",
+                      flush=True)
+        if time.time() - T0 > deadline:
+            for name, p in procs.items():
+                print(f"[{time.time() - T0:6.0f} s] deadline: stopping {name}{suffix}",
+                      flush=True)
+                p.send_signal(signal.SIGINT)
+            time.sleep(10)
+            for name, p in procs.items():
+                if p.poll() is None:
+                    p.kill()
+                codes[name] = p.wait()
+            break
+        time.sleep(2)
+    return codes
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--job", action="append", required=True, help="NAME::train flags")
+    ap.add_argument("--common", default="", help="flags added to every job")
+    ap.add_argument("--deadline-s", type=float, default=560.0)
+    ap.add_argument("--maze-episodes", type=int, default=20)
+    args = ap.parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = dict(j.split("::", 1) for j in args.job)
+    env = dict(os.environ, PYTHONUNBUFFERED="1",
+               XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / len(jobs):.2f}")
+    train = {name: [sys.executable, "-m", "eirm_jax.train", *shlex.split(args.common),
+                    *shlex.split(flags), "--out", str(out / name)]
+             for name, flags in jobs.items()}
+    codes = launch(train, out, env, args.deadline_s, "")
+    pack(out)
+    if args.maze_episodes:
+        tests = {name: [sys.executable, "-m", "eirm_jax.evaluate", "--run", str(out / name),
+                        "--scenes", "maze", "--episodes", str(args.maze_episodes),
+                        "--out", str(out / name / "maze.jsonl")]
+                 for name, code in codes.items() if code == 0}
+        launch(tests, out, env, args.deadline_s + 30, "_maze")
+        pack(out)
+    print(f"\n{'run':>10} {'scene':>8} {'noise':>7} {'seed':>4}  SR    CR    AV    MV")
+    for name in jobs:
+        for fname in ("eval.jsonl", "maze.jsonl"):
+            f = out / name / fname
+            if not f.exists():
+                continue
+            rows = [json.loads(x) for x in f.read_text().splitlines() if x]
+            if fname == "eval.jsonl" and rows:
+                rows = [r for r in rows if r["step"] == rows[-1]["step"]]
+            for r in rows:
+                print(f"{name:>10} {r.get('scene', '-'):>8} {r['noise']:>7} {r['seed']:>4}  "
+                      f"{r['success_rate']:.2f}  {r['collision_rate']:.2f}  "
+                      f"{r['average_velocity']:.2f}  {r['max_velocity']:.2f}")
+    print(f"exit codes: {codes}; {time.time() - T0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
