@@ -8,7 +8,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
+
+# mujoco-mjx announces on stdout that its optional Warp backend is missing ("Failed to import
+# warp"); the JAX backend used here needs none of it, and a user's first output line should be
+# ours. Importing it once here, quietly, caches the module for every later import.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx  # noqa: F401
 
 from envs.nav_env import STATE_FIELDS, STATE_SIZE, EnvConfig, NavEnv, State
 from envs.scene import MoverSpec, SceneSpec

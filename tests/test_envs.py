@@ -18,14 +18,35 @@ MAX_STEPS = 3
 
 
 class Compiled:
+    """Jitted, vmapped auto-reset `reset` and `step` of one scene; the noise regime of each env's
+    episode is a traced argument (default: the env's own, `high`)."""
+
     def __init__(self, scene, overrides):
         self.env = envs.make(scene, noise="high", max_steps=MAX_STEPS, **overrides)
         self.wrapped = envs.AutoReset(self.env)
-        self.reset = jax.jit(jax.vmap(self.wrapped.reset))
-        self.step = jax.jit(jax.vmap(self.wrapped.step))
+        self.traces = {"reset": 0, "step": 0}  # how often jit traced each (compilations)
 
-    def fresh(self, seed=0):
-        return self.reset(jax.random.split(jax.random.PRNGKey(seed), BATCH))
+        def counted(name, fn):
+            def traced(*args):
+                self.traces[name] += 1
+                return fn(*args)
+            return traced
+
+        self._reset = jax.jit(jax.vmap(counted("reset", self.wrapped.reset)))
+        self._step = jax.jit(jax.vmap(counted("step", self.wrapped.step)))
+
+    def regimes(self, regime=None):
+        r = self.env.default_regime if regime is None else regime
+        return jnp.broadcast_to(jnp.asarray(r, jnp.int32), (BATCH,))
+
+    def reset(self, keys, regime=None):
+        return self._reset(keys, self.regimes(regime))
+
+    def step(self, state, action, regime=None):
+        return self._step(state, action, self.regimes(regime))
+
+    def fresh(self, seed=0, regime=None):
+        return self.reset(jax.random.split(jax.random.PRNGKey(seed), BATCH), regime)
 
 
 _CACHE = {}
@@ -189,3 +210,31 @@ def test_bad_names_and_overrides():
         envs.make("office", min_start_goal_distance=100, image_height=4, image_width=4)
     with pytest.raises(ValueError, match="already registered"):
         envs.register(envs.scene_spec("office"))
+
+
+def test_noise_regime_is_episode_state(small_overrides):
+    """One compiled env serves every regime: a reset's regime sets the episode's noise and the
+    model the localisation source declares; an auto-reset starts the next episode under the
+    regime given to that call, while a running episode keeps its own."""
+    from envs import noise as noise_lib
+
+    c = compiled("office", small_overrides)
+    normal, level2 = noise_lib.regime_index("normal"), noise_lib.regime_index("level2")
+    regimes = jnp.array([normal, level2, normal, level2], jnp.int32)
+    state = c.fresh(5, regimes)
+    nm, realised = state.info["noise_model"], state.info["noise"]
+    np.testing.assert_array_equal(np.asarray(nm.regime), np.asarray(regimes))
+    bias = np.abs(np.asarray(realised.bias))
+    np.testing.assert_allclose(bias[[0, 2]], 0.0)  # Normal: no bias
+    np.testing.assert_allclose(bias[[1, 3], :2], 2.0, rtol=1e-6)  # level 2: 2 m per axis
+    np.testing.assert_allclose(np.asarray(nm.bias_high)[1, :2], np.sqrt(12.0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(nm.std_high)[0], 0.05)
+    # a running episode ignores the regime of the call; a new one takes it
+    high = noise_lib.regime_index("high")
+    for _ in range(MAX_STEPS + 2):
+        state = c.step(state, jnp.zeros((BATCH, 2)), high)
+        first = np.asarray(state.info["first"]) > 0
+        got = np.asarray(state.info["noise_model"].regime)
+        assert np.all(got[first] == high)
+    assert np.all(np.asarray(state.info["noise_model"].regime) == high)  # every env restarted
+    assert c.traces == {"reset": 1, "step": 1}

@@ -72,3 +72,33 @@ def test_bad_ranges():
         noise.NoiseRange(1.0, 0.0, 0.1, 0.1)
     with pytest.raises(ValueError, match="std_min"):
         noise.NoiseRange(0.0, 0.0, -0.1, 0.1)
+
+
+def test_regime_table_draws_each_regime_from_one_compiled_sampler():
+    """The regime is traced data: one jitted sampler serves every preset, and per-episode
+    statistics match the preset the index names; the declared model is that preset's."""
+    table = noise.RegimeTable(random_sign=True)
+    n = 20000
+    sample = jax.jit(jax.vmap(table.sample, in_axes=(0, None)))
+    traces = []
+    keys = jax.random.split(jax.random.PRNGKey(3), n)
+    for name in ("normal", "high", "level2"):
+        r = noise.regime_index(name)
+        episode, model = sample(keys, jnp.int32(r))
+        traces.append(sample._cache_size())
+        p = noise.preset(name)
+        bias, std = np.asarray(episode.bias), np.asarray(episode.std)
+        np.testing.assert_allclose(np.abs(bias).mean(0), (p.bias_min + p.bias_max) / 2, atol=0.02)
+        np.testing.assert_allclose(std.mean(0), (p.std_min + p.std_max) / 2, atol=0.01)
+        lo, hi = p.bias_range(True)
+        np.testing.assert_allclose(np.asarray(model.bias_low[0]), lo)
+        np.testing.assert_allclose(np.asarray(model.bias_high[0]), hi)
+        np.testing.assert_allclose(np.asarray(model.std_low[0]), p.std_min)
+        np.testing.assert_allclose(np.asarray(model.std_high[0]), p.std_max)
+        assert np.all(np.asarray(model.regime) == r)
+        # eq. 21 on the declared interval is the variance of the bias actually applied
+        np.testing.assert_allclose(((hi - lo) ** 2 / 12)[:2], bias[:, :2].var(0), rtol=0.05,
+                                   atol=1e-4)
+    assert traces == [1, 1, 1]
+    with pytest.raises(ValueError, match="loud"):
+        noise.regime_index("loud")

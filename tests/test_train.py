@@ -11,6 +11,7 @@ import pathlib
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -21,7 +22,7 @@ from envs.scene import SceneSpec, xml_dir
 ASSETS = pathlib.Path(__file__).parent / "assets"
 STEPS = 6000
 CONFIG = dict(
-    scene="open", noise="normal", image_height=8, image_width=10, num_envs=4,
+    scene="open", noise="normal", inject="off", image_height=8, image_width=10, num_envs=4,
     iterations_per_chunk=25, updates_per_iteration=4, warmup_steps=400, buffer_size=8000,
     virtual_buffer_size=2000, batch_size=64, model_batch_size=32, rollout_batch=32,
     latent_size=16, hidden_sizes=(64, 64), model_hidden=(64, 64), channels=(8, 8, 8),
@@ -204,13 +205,19 @@ def test_malformed_checkpoint_is_reported(open_scene, learned, tmp_path, capsys)
 
 
 def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, learned, tmp_path,
-                                                              capsys):
+                                                              capsys, monkeypatch):
     from eirm_jax.evaluate import main
+    from eirm_jax.trainer import Trainer
 
+    traces = []  # the evaluator's policy is traced once per compilation
+    act = Trainer.act
+    monkeypatch.setattr(Trainer, "act", lambda self, *a, **k: (traces.append(1),
+                                                              act(self, *a, **k))[1])
     run_dir = learned["eirm"]["out"]
     out = tmp_path / "test.jsonl"
     assert main(["--run", run_dir, "--noise", "normal,level2", "--episodes", "32",
                  "--out", str(out)]) == 0
+    assert len(traces) == 1  # one compiled evaluator for both noise levels
     rows = [json.loads(x) for x in out.read_text().splitlines()]
     assert [(r["scene"], r["noise"]) for r in rows] == [("open", "normal"), ("open", "level2")]
     final = learned["eirm"]["final_eval"][0]  # trained under "normal": the same episodes
@@ -226,3 +233,54 @@ def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, lear
         assert main(args) == 2, args
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
+
+
+def test_noise_schedule_injects_inside_the_window(open_scene):
+    """Episodes that start inside --inject-window (fractions of --total-steps) draw --inject,
+    all others --noise; --inject off keeps --noise throughout."""
+    from eirm_jax.config import TrainConfig, resolve
+    from eirm_jax.trainer import Trainer
+
+    cfg, _ = resolve(TrainConfig(algo="sac", total_steps=1000, **dict(CONFIG, inject="high")),
+                     "cpu")
+    trainer = Trainer(cfg)
+    normal, high = noise_lib.regime_index("normal"), noise_lib.regime_index("high")
+    # 4 envs: iteration i has done 4 i env steps; the window is [400, 600)
+    got = {i: int(trainer.scheduled_regime(jnp.int32(i))) for i in (0, 99, 100, 149, 150, 249)}
+    assert got == {0: normal, 99: normal, 100: high, 149: high, 150: normal, 249: normal}
+    off = Trainer(resolve(TrainConfig(algo="sac", total_steps=1000, **CONFIG),
+                          "cpu")[0])
+    assert int(off.scheduled_regime(jnp.int32(120))) == normal
+
+
+def test_time_limit_ends_the_run_with_an_evaluation(open_scene, learned, tmp_path, capsys):
+    from eirm_jax.train import main
+
+    out = tmp_path / "run"
+    assert main(_cli_args(algo="eirm", eval_episodes=4, eval_noise="level0", out=str(out),
+                          total_steps=3 * CHUNK_STEPS, time_limit_s=0.001)) == 0
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [CHUNK_STEPS]
+    evals = [json.loads(x) for x in (out / "eval.jsonl").read_text().splitlines()]
+    assert [(e["step"], e["noise"]) for e in evals] == [(CHUNK_STEPS, "level0")]
+    assert (out / "checkpoints" / "1").is_dir()
+    assert "--time-limit-s=0.001 reached" in capsys.readouterr().out
+
+
+def test_checkpoint_without_buffers_is_evaluable_not_resumable(open_scene, learned, tmp_path,
+                                                              capsys):
+    from eirm_jax import evaluate
+    from eirm_jax.train import main
+
+    out = tmp_path / "run"
+    common = dict(algo="eirm", eval_episodes=4, eval_noise="level0", out=str(out))
+    assert main(_cli_args(total_steps=CHUNK_STEPS, checkpoint_buffers=False, **common)) == 0
+    capsys.readouterr()
+    assert main(_cli_args(total_steps=2 * CHUNK_STEPS, resume=True, **common)) == 2
+    err = capsys.readouterr().err
+    assert "can be evaluated, not resumed" in err and err.count("\n") == 1
+    final = json.loads((out / "eval.jsonl").read_text().splitlines()[-1])
+    assert evaluate.main(["--run", str(out), "--noise", "level0", "--episodes", "4"]) == 0
+    row = json.loads((out / "test.jsonl").read_text().splitlines()[0])
+    assert row["success_rate"] == final["success_rate"]
+    assert row["episode_reward"] == pytest.approx(final["episode_reward"], rel=1e-5)
