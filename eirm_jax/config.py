@@ -25,8 +25,8 @@ EIRM_FAMILY = ("eirm", "eirm_wo_nu", "eirm_wo_eu")
 # What a run shrinks to without a GPU (only fields the user left unset). XLA's CPU convolutions
 # make a paper-size update take about 0.4 s on two cores, so the CPU preset is smaller in every
 # direction: a few minutes end to end instead of hours.
-CPU_PRESET = dict(image_height=16, image_width=20, num_envs=4, total_steps=3000,
-                  iterations_per_chunk=25, channels=(16, 32, 32),
+CPU_PRESET = dict(image_height=16, image_width=20, num_envs=8, total_steps=30_000,
+                  iterations_per_chunk=50, channels=(16, 32, 32),
                   latent_size=64, hidden_sizes=(256, 128), model_hidden=(128, 128),
                   encoder_dtype="float32", kernel_size=3, batch_size=64, buffer_size=20_000,
                   warmup_steps=1000)
@@ -65,9 +65,10 @@ class TrainConfig:
     seeds: Optional[str] = None
     """Comma-separated seeds trained together as one vmapped program, e.g. "0,1,2"."""
     total_steps: Optional[int] = None
-    """Environment steps (all environments together); default 100k on a GPU, 3k on CPU."""
+    """Environment steps per seed (all environments together); default 200k on a GPU, 30k on
+    CPU."""
     num_envs: Optional[int] = None
-    """Parallel environments; default 16 on a GPU, 4 on CPU."""
+    """Parallel environments per seed; default 64 on a GPU, 8 on CPU."""
     image_height: Optional[int] = None
     """Camera height H; default 128 on a GPU (paper), 16 on CPU."""
     image_width: Optional[int] = None
@@ -98,8 +99,8 @@ class TrainConfig:
     iterations_per_chunk: Optional[int] = None
     """Iterations (one vectorised env step plus its updates each) per jitted, scanned chunk."""
     updates_per_iteration: Optional[int] = None
-    """Actor-critic gradient updates per iteration; default num_envs on a GPU (one per env step),
-    2 on CPU."""
+    """Actor-critic gradient updates per iteration; default round(num_envs x UTD), UTD = 0.25
+    on a GPU, 0.5 on CPU (updates per env step)."""
     model_updates_per_iteration: int = 1
     """World-model gradient steps per iteration (model-based algorithms)."""
     warmup_steps: Optional[int] = None
