@@ -25,6 +25,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.custom_batching import custom_vmap
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -96,6 +97,64 @@ class CostCritic(nn.Module):
         return MLP(self.hidden_sizes, 1)(jnp.concatenate([features, action], -1))[..., 0]
 
 
+def unrolled_under_vmap(apply):
+    """`apply(params, x)` whose batching over *independent parameter sets* (seeds vmapped as one
+    program) is a Python loop of plain calls, one per set, instead of JAX's batching rule.
+
+    The rule turns a convolution whose kernel is batched into a grouped convolution (and its
+    weight gradient into a batch-grouped one); measured on CPU, the encoder's gradient for 3
+    vmapped seeds took 23 ms against 2.5 ms for one seed and 6.2 ms for the loop, and a 3-seed
+    paper-size program on an H200 did not finish its first chunk in 9 minutes. Batching over
+    inputs alone (parameters shared) keeps the ordinary rule. Reverse mode recomputes the
+    forward pass in the backward one (a custom VJP whose two halves are both loop-batched)."""
+
+    def slices(tree, batched, i):
+        return jax.tree.map(lambda leaf, b: leaf[i] if b else leaf, tree, batched)
+
+    def rule(fn):
+        def batched_rule(axis_size, in_batched, params, *args):
+            p_batched, *a_batched = in_batched
+            if not any(jax.tree.leaves(p_batched)):  # shared parameters: the ordinary rule
+                axes = [0 if b else None for b in a_batched]
+                out = jax.vmap(fn, in_axes=(None, *axes))(params, *args)
+            else:
+                outs = [fn(slices(params, p_batched, i),
+                           *[x[i] if b else x for x, b in zip(args, a_batched)])
+                        for i in range(axis_size)]
+                out = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+            return out, jax.tree.map(lambda _: True, out)
+        return batched_rule
+
+    @custom_vmap
+    def forward(params, x):
+        return apply(params, x)
+
+    forward.def_vmap(rule(apply))
+
+    def param_grads(params, x, g):
+        return jax.vjp(lambda p: apply(p, x), params)[1](g)[0]
+
+    @custom_vmap
+    def backward(params, x, g):
+        return param_grads(params, x, g)
+
+    backward.def_vmap(rule(param_grads))
+
+    @jax.custom_vjp
+    def f(params, x):
+        return forward(params, x)
+
+    def f_fwd(params, x):
+        return forward(params, x), (params, x)
+
+    def f_bwd(res, g):
+        params, x = res
+        return backward(params, x, g), jnp.zeros_like(x)  # no gradient reaches the images
+
+    f.defvjp(f_fwd, f_bwd)
+    return f
+
+
 def random_shift(rng, images: jax.Array, pad: int) -> jax.Array:
     """DrQ's image augmentation (Yarats et al. 2021): pad each sample's frames by `pad` pixels
     (edge values) and crop back at a random offset, the same offset for the frames of a sample.
@@ -135,6 +194,16 @@ class Networks(struct.PyTreeNode):
     critic: TwinCritic = struct.field(pytree_node=False)
     cost_critic: CostCritic = struct.field(pytree_node=False)
     state_indices: tuple[int, ...] = struct.field(pytree_node=False)
+    unroll_seeds: bool = struct.field(pytree_node=False, default=False)
+
+    def encode(self, encoder_params, image) -> jax.Array:
+        """z of the images, (..., 3, H, W, 3) uint8 -> (..., latent). With `unroll_seeds`, a
+        vmap over seeds (several parameter sets) runs one plain encoder per seed
+        (`unrolled_under_vmap`) instead of grouped convolutions."""
+        if not self.unroll_seeds:
+            return self.encoder.apply(encoder_params, image)
+        x = image.astype(self.encoder.dtype)  # the differentiable input of the custom VJP
+        return _unrolled_encoders(self.encoder)(encoder_params, x)
 
     def features(self, z, state):
         """Head input: the visual latent joined with the selected goal features."""
@@ -143,7 +212,7 @@ class Networks(struct.PyTreeNode):
     def init(self, rng, image, state, init_alpha: float) -> AgentParams:
         k_enc, k_act, k_cri, k_cost = jax.random.split(rng, 4)
         enc = self.encoder.init(k_enc, image)
-        z = self.encoder.apply(enc, image)
+        z = self.encode(enc, image)
         feats = self.features(z, state)
         action = jnp.zeros(feats.shape[:-1] + (self.actor.action_size,))
         actor = self.actor.init(k_act, feats)
@@ -163,10 +232,22 @@ class Networks(struct.PyTreeNode):
         return jnp.tanh(mean)
 
 
+_UNROLLED: dict = {}
+
+
+def _unrolled_encoders(encoder: Encoder):
+    """One `unrolled_under_vmap` wrapper per encoder description (modules are hashable)."""
+    if encoder not in _UNROLLED:
+        _UNROLLED[encoder] = unrolled_under_vmap(encoder.apply)
+    return _UNROLLED[encoder]
+
+
 def make_networks(channels, latent_size, hidden_sizes, action_size=2,
-                  state_indices=(0, 1), encoder_dtype="float32", kernel_size=5) -> Networks:
+                  state_indices=(0, 1), encoder_dtype="float32", kernel_size=5,
+                  unroll_seeds=False) -> Networks:
     return Networks(encoder=Encoder(tuple(channels), latent_size, jnp.dtype(encoder_dtype),
                                     kernel_size),
+                    unroll_seeds=unroll_seeds,
                     actor=Actor(tuple(hidden_sizes), action_size),
                     critic=TwinCritic(tuple(hidden_sizes)),
                     cost_critic=CostCritic(tuple(hidden_sizes)),

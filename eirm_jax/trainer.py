@@ -85,8 +85,11 @@ class Trainer:
         self.base_env = self.env.env
         self.num_envs = c.num_envs
         self.state_size = envs.STATE_SIZE
+        # several seeds are one vmapped program: their encoders run as a loop of plain
+        # convolutions (eirm_jax.networks.unrolled_under_vmap), not as grouped ones
         self.nets = make_networks(c.channels, c.latent_size, c.hidden_sizes, ACTION_SIZE,
-                                  encoder_dtype=c.encoder_dtype, kernel_size=c.kernel_size)
+                                  encoder_dtype=c.encoder_dtype, kernel_size=c.kernel_size,
+                                  unroll_seeds=len(c.seed_list) > 1)
         self.target_entropy = -float(ACTION_SIZE)
         self.critic_tx = optax.adam(c.critic_lr)
         self.actor_tx = optax.adam(c.actor_lr)
@@ -194,7 +197,7 @@ class Trainer:
         best-valued candidate within the constraint, else the least risky one.
         """
         c = self.config
-        z = self.nets.encoder.apply(params.encoder, obs["image"])
+        z = self.nets.encode(params.encoder, obs["image"])
         feats = self.nets.features(z, obs["state"])
         dist = self.nets.policy(params.actor, feats)
         k_sample, k_cand, k_uniform = jax.random.split(rng, 3)
@@ -235,7 +238,7 @@ class Trainer:
         m = self.model.config
         n, b = m.ensemble_size, m.batch_size
         t = ts.real.sample(rng, n * b, self.groups)  # bootstrap: with replacement, per member
-        z = jax.lax.stop_gradient(self.nets.encoder.apply(ts.params.encoder, t.image))
+        z = jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.image))
         target = t.next_state if m.target == "noisy" else t.next_true_state
         batch = WorldModelBatch(state=t.state, latent=z, action=t.action,
                                 delta=target - t.state, cost=t.cost, termination=t.collision,
@@ -269,7 +272,7 @@ class Trainer:
         g = self.groups
         row, env, mask = ts.real.sample_index(k_idx, g, c.rollout_batch // g)  # (G, R / G)
         t = ts.real.gather_grouped(g, row, env, mask)  # flat (R, ...)
-        z = jax.lax.stop_gradient(self.nets.encoder.apply(ts.params.encoder, t.image))
+        z = jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.image))
         offset = t.state - t.true_state  # the source step's noise
         source_ended = t.terminal  # (1) above
         mparams = ts.model.params
@@ -347,7 +350,7 @@ class Trainer:
         next_image = random_shift(k_aug_next, batch.next_image, c.augment_pad)
 
         # targets, with the EMA encoder, bootstrapped `steps` real steps ahead
-        z_next = nets.encoder.apply(p.target_encoder, next_image)
+        z_next = nets.encode(p.target_encoder, next_image)
         f_next = nets.features(z_next, batch.next_state)
         next_dist = nets.policy(p.actor, f_next)
         a_next, logp_next = next_dist.sample_and_log_prob(seed=k_next)
@@ -361,7 +364,7 @@ class Trainer:
 
         def critic_objective(trainable):
             enc, critic, cost_critic = trainable
-            z = nets.encoder.apply(enc, image)
+            z = nets.encode(enc, image)
             f = nets.features(z, batch.state)
             q = nets.critic.apply(critic, f, batch.action)
             loss = losses.critic_loss(q, y, batch.mask)

@@ -32,7 +32,9 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
         image_width=width, iterations_per_chunk=iterations,
         updates_per_iteration=max(1, int(round(num_envs * utd))), warmup_steps=0,
         encoder_dtype=encoder_dtype, total_steps=iterations * num_envs * chunks,
-        batch_size=batch_size, n_step=n_step, out="/tmp/bench_train"), jax.default_backend())
+        batch_size=batch_size, n_step=n_step, out="/tmp/bench_train",
+        seeds=",".join(str(i) for i in range(seeds)) if seeds > 1 else None),
+        jax.default_backend())
     trainer = Trainer(cfg)
     t0 = time.perf_counter()
     if devices or seeds > 1:  # sharded over a mesh (eirm_jax.train.build); seeds vmapped
