@@ -155,6 +155,10 @@ class TrainConfig:
     """World-model members N."""
     model_hidden: Optional[tuple[int, ...]] = None
     """World-model member widths; default 200-200-200 on a GPU, 128-128 on CPU."""
+    model_noise_context: bool = True
+    """The world model also reads the noise std the localisation source declares for the
+    episode, so its learned variance (eq. 22) follows the active regime rather than the mix of
+    regimes in the replay (NOTES.md item 18)."""
     model_target: str = "noisy"
     """World-model target: "noisy" next state (default) or "true" next state (eq. 17 as printed)."""
     latent_size: Optional[int] = None

@@ -223,9 +223,9 @@ class IntegrityReport:
 
 @functools.partial(jax.jit, static_argnames=("model", "risk_form", "use_noise",
                                              "use_epistemic"))
-def _monitor(model, params, state, latent, action, bias_var, alert_limit, lam, k, risk_form,
-             use_noise, use_epistemic):
-    pred = model.predict(params, state, latent, action)
+def _monitor(model, params, state, latent, action, context, bias_var, alert_limit, lam, k,
+             risk_form, use_noise, use_epistemic):
+    pred = model.predict(params, state, latent, action, context)
     idx = model.config.position_indices
     means = pred.mean[..., idx]  # (N, ..., 2): predicted next position offsets (m)
     variances = pred.variance[..., idx]
@@ -242,7 +242,8 @@ def _monitor(model, params, state, latent, action, bias_var, alert_limit, lam, k
 
 def monitor(model: Any, params: Any, state, latent, action, *, bias_var, alert_limit,
             lam: float = 0.2, risk_form: str = "probability", k_conf=K_CONF_95,
-            use_noise: bool = True, use_epistemic: bool = True) -> IntegrityReport:
+            use_noise: bool = True, use_epistemic: bool = True,
+            context=None) -> IntegrityReport:
     """The integrity monitor: ensemble parameters, observation and action -> `IntegrityReport`.
 
     Args:
@@ -256,9 +257,11 @@ def monitor(model: Any, params: Any, state, latent, action, *, bias_var, alert_l
       lam, risk_form, k_conf: as in `eirm_risk`.
       use_noise: False drops sigma_noise^2 (the "w/o NU" ablation).
       use_epistemic: False drops sigma_epist^2 (the "w/o EU" ablation).
+      context: the model's extra input, for a model built with `context_size` > 0 (the
+        trainer's: the declared noise std of the episode).
     """
     _check_risk_args(risk_form, alert_limit, lam, k_conf)
     _check("bias_var", bias_var, lambda v: v >= 0, ">= 0")
-    model.check_inputs(state, latent, action)
-    return _monitor(model, params, state, latent, action, bias_var, alert_limit, lam, k_conf,
-                    risk_form, bool(use_noise), bool(use_epistemic))
+    model.check_inputs(state, latent, action, context)
+    return _monitor(model, params, state, latent, action, context, bias_var, alert_limit, lam,
+                    k_conf, risk_form, bool(use_noise), bool(use_epistemic))

@@ -51,7 +51,7 @@ class Transitions:
     reward: jax.Array  # (B,)
     cost: jax.Array  # (B,) env cost c (real) or predicted cost probability (virtual)
     risk: jax.Array  # (B,) the constraint signal (n-step discounted sum for real samples)
-    bias_var: jax.Array  # (B,) the monitor's sigma_bias^2 in the sample's episode
+    regime: jax.Array  # int32 (B,) noise regime of the sample's episode
     collision: jax.Array  # (B,) the (last) step used ended in a collision
     steps: jax.Array  # (B,) real steps the sample spans (1 for virtual ones)
     next_image: jax.Array  # uint8 (B, 3, H, W, 3)
@@ -72,7 +72,7 @@ class RealBuffer:
     reward: jax.Array  # (T, E)
     cost: jax.Array  # (T, E)
     risk: jax.Array  # (T, E) the algorithm's per-step constraint signal of the executed action
-    bias_var: jax.Array  # (T, E) the monitor's sigma_bias^2 (eq. 21) in the row's episode
+    regime: jax.Array  # int32 (T, E) noise regime of the row's episode (envs.noise.REGIMES)
     collision: jax.Array  # (T, E)
     terminal: jax.Array  # (T, E)
     valid: jax.Array  # (T, E)
@@ -90,7 +90,8 @@ class RealBuffer:
         return cls(frames=jnp.zeros((rows, envs, height, width, 3), jnp.uint8),
                    state=z(state_size), true_state=z(state_size),
                    episode_step=jnp.zeros((rows, envs), jnp.int32), action=z(action_size),
-                   reward=z(), cost=z(), risk=z(), bias_var=z(), collision=z(), terminal=z(),
+                   reward=z(), cost=z(), risk=z(),
+                   regime=jnp.zeros((rows, envs), jnp.int32), collision=z(), terminal=z(),
                    valid=z(),
                    time=jnp.full((rows,), -(2 ** 30), jnp.int32), cursor=jnp.int32(0),
                    count=jnp.int32(0))
@@ -100,7 +101,7 @@ class RealBuffer:
         return self.frames.shape[0]
 
     def add(self, time, frame, state, true_state, episode_step, action, reward, cost, risk,
-            bias_var, collision, terminal, valid) -> "RealBuffer":
+            regime, collision, terminal, valid) -> "RealBuffer":
         """Writes one row (every leaf has a leading env axis)."""
         c = self.cursor
         up = lambda buf, x: buf.at[c].set(x.astype(buf.dtype))  # noqa: E731
@@ -109,7 +110,7 @@ class RealBuffer:
             true_state=up(self.true_state, true_state),
             episode_step=up(self.episode_step, episode_step), action=up(self.action, action),
             reward=up(self.reward, reward), cost=up(self.cost, cost), risk=up(self.risk, risk),
-            bias_var=up(self.bias_var, bias_var), collision=up(self.collision, collision), terminal=up(self.terminal, terminal),
+            regime=up(self.regime, regime), collision=up(self.collision, collision), terminal=up(self.terminal, terminal),
             valid=up(self.valid, valid), time=self.time.at[c].set(time),
             cursor=(c + 1) % self.rows, count=self.count + 1)
 
@@ -148,7 +149,7 @@ class RealBuffer:
         return Transitions(
             image=self._stack(row, env, ep), state=self.state[row, env],
             true_state=self.true_state[row, env], action=self.action[row, env],
-            reward=ret, cost=self.cost[row, env], risk=risk, bias_var=self.bias_var[row, env],
+            reward=ret, cost=self.cost[row, env], risk=risk, regime=self.regime[row, env],
             collision=collision, steps=steps,
             next_image=self._stack(nxt, env, ep + n), next_state=self.state[nxt, env],
             next_true_state=self.true_state[nxt, env], terminal=terminal,
@@ -198,7 +199,7 @@ class RealBuffer:
 
 # RealBuffer leaves with an env axis (axis 1); `time`, `cursor` and `count` have none.
 PER_ENV_FIELDS = ("frames", "state", "true_state", "episode_step", "action", "reward", "cost",
-                  "risk", "bias_var", "collision", "terminal", "valid")
+                  "risk", "regime", "collision", "terminal", "valid")
 
 
 @struct.dataclass
@@ -262,7 +263,7 @@ class VirtualBuffer:
             return Transitions(
                 image=rb._stack(row, env, ep), state=vb.state[i], true_state=vb.true_state[i],
                 action=vb.action[i], reward=vb.reward[i], cost=vb.cost[i], risk=vb.risk[i],
-                bias_var=rb.bias_var[row, env],
+                regime=rb.regime[row, env],
                 collision=vb.collision[i], steps=jnp.ones(i.shape),
                 next_image=rb._stack((row + 1) % rb.rows, env, ep + 1),
                 next_state=vb.next_state[i], next_true_state=vb.next_true_state[i],

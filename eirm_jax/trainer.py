@@ -48,6 +48,10 @@ from eirm_jax.world_model import (
 )
 
 ACTION_SIZE = 2
+# The world model's context: the declared noise std of x, y, v, w (envs.noise.NoiseModel, the
+# midpoint of each interval) over the largest std of Table I, so that it lies in [0, 1].
+CONTEXT_SIZE = 4
+CONTEXT_SCALE = 0.5
 
 
 @struct.dataclass
@@ -106,7 +110,9 @@ class Trainer:
                 WorldModelConfig(ensemble_size=c.ensemble_size, hidden_sizes=c.model_hidden,
                                  learning_rate=c.model_lr, batch_size=c.model_batch_size,
                                  position_indices=envs.nav_env.POSITION_INDICES,
-                                 target=c.model_target))
+                                 target=c.model_target),
+                context_size=CONTEXT_SIZE if c.model_noise_context else 0)
+        self.regimes = self.base_env.regimes  # regime index -> declared noise model
         # the training noise schedule: regimes as indices (episode state, see envs.noise)
         self.base_regime = noise_lib.regime_index(c.noise)
         self.inject_regime = noise_lib.regime_index(c.inject) if c.injecting else self.base_regime
@@ -170,13 +176,27 @@ class Trainer:
         pos = noise_lib.POSITION
         return im.bias_variance(noise_model.bias_low[..., pos], noise_model.bias_high[..., pos])
 
-    def report(self, model_params, state, z, action, bias_var) -> im.IntegrityReport:
-        """PL and EIRM of (state, action) under the algorithm's monitor (model-based only)."""
+    def model_context(self, noise_model) -> Optional[jax.Array]:
+        """The world model's context from the declared noise model (None without one)."""
+        if not self.model.context_size:
+            return None
+        return (noise_model.std_low + noise_model.std_high) / (2.0 * CONTEXT_SCALE)
+
+    def report(self, model_params, state, z, action, noise_model) -> im.IntegrityReport:
+        """PL and EIRM of (state, action) under the algorithm's monitor (model-based only), with
+        the episode's declared noise model (eq. 21's interval, the model's context)."""
         c = self.config
+        bias_var = self.bias_variance(noise_model)
+        context = self.model_context(noise_model)
+        lead = jnp.shape(state)[:-1]
+        if jnp.ndim(bias_var) and jnp.ndim(bias_var) < len(lead):  # (E,) against (E, K)
+            bias_var = bias_var.reshape(bias_var.shape + (1,) * (len(lead) - bias_var.ndim))
+        if context is not None and context.ndim < len(lead) + 1:
+            context = jnp.expand_dims(context, tuple(range(context.ndim - 1, len(lead))))
         return im.monitor(self.model, model_params, state, z, action, bias_var=bias_var,
                           alert_limit=c.alert_limit, lam=c.lam, risk_form=c.risk_form,
                           k_conf=self.k_conf, use_noise=self.use_noise,
-                          use_epistemic=self.use_epistemic)
+                          use_epistemic=self.use_epistemic, context=context)
 
     def eirm_from_pl(self, pl, cost):
         """EIRM (eq. 25, the configured form) of given PL and cost c_t."""
@@ -207,13 +227,15 @@ class Trainer:
             uniform = jax.random.uniform(k_uniform, default.shape, minval=-1.0, maxval=1.0)
             default = jnp.where(explore_uniform[:, None], uniform, default)
         info = {}
-        bias_var = self.bias_variance(noise_model) if self.model is not None else None
+        if self.model is not None and noise_model is None:
+            raise ValueError("Trainer.act needs the declared noise model of the observation "
+                             "(info['noise_model']) for the monitor")
         if c.shield:
             k = c.shield_candidates
             samples = dist.sample(seed=k_cand, sample_shape=(k - 1,))  # (K-1, E, A)
             cands = jnp.concatenate([default[None], samples], 0).swapaxes(0, 1)  # (E, K, A)
             rep = self.report(model_params, obs["state"][:, None], z[:, None], cands,
-                              jnp.asarray(bias_var)[..., None])  # (E, K)
+                              noise_model)  # (E, K)
             q = jnp.min(self.nets.critic.apply(
                 params.critic, jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]),
                 cands), axis=0)
@@ -230,7 +252,7 @@ class Trainer:
         else:
             action = default
             if self.model is not None:
-                info["report"] = self.report(model_params, obs["state"], z, action, bias_var)
+                info["report"] = self.report(model_params, obs["state"], z, action, noise_model)
         return action, z, info
 
     # ------------------------------------------------------------------ world model
@@ -242,7 +264,8 @@ class Trainer:
         target = t.next_state if m.target == "noisy" else t.next_true_state
         batch = WorldModelBatch(state=t.state, latent=z, action=t.action,
                                 delta=target - t.state, cost=t.cost, termination=t.collision,
-                                mask=t.mask)
+                                mask=t.mask,
+                                context=self.model_context(self.regimes.model(t.regime)))
         return jax.tree.map(lambda x: x.reshape((n, b) + x.shape[1:]), batch)
 
     def _train_model(self, ts: TrainState, rng):
@@ -276,13 +299,14 @@ class Trainer:
         offset = t.state - t.true_state  # the source step's noise
         source_ended = t.terminal  # (1) above
         mparams = ts.model.params
+        noise_model = self.regimes.model(t.regime)  # the source episodes' declared noise
         d_max = self.base_env.d_max
 
         def step(carry, k):
             s, s_true, alive = carry
             k_pi, k_m = jax.random.split(k)
             a = self.nets.policy(ts.params.actor, self.nets.features(z, s)).sample(seed=k_pi)
-            out = self.model.sample_next(mparams, k_m, s, z, a)
+            out = self.model.sample_next(mparams, k_m, s, z, a, self.model_context(noise_model))
             # out["next_state"] is s~ + the predicted delta: the next noisy state (target
             # "noisy"; its true counterpart estimated with the source's offset) or the next true
             # state (target "true"), which gets the source's noise back for the agent's input
@@ -301,7 +325,7 @@ class Trainer:
             terminal = jnp.maximum(success.astype(jnp.float32), out["termination"])
             keep = alive * jnp.where(source_ended > 0, terminal, 1.0)
             if c.constrained:  # the constraint signal with the predicted cost as its c_t
-                pl = self.report(mparams, s, z, a, t.bias_var).protection_level
+                pl = self.report(mparams, s, z, a, noise_model).protection_level
                 risk = self.eirm_from_pl(pl, out["cost_probability"])
             else:
                 risk = out["cost_probability"]
@@ -439,15 +463,13 @@ class Trainer:
         if c.model_based:
             rep = info["report"]
             step_risk = self.eirm_from_pl(rep.protection_level, new_env.cost)
-            bias_var = jnp.broadcast_to(rep.bias_variance, (self.num_envs,))
         else:
             step_risk = new_env.cost
-            bias_var = jnp.zeros(self.num_envs)
         real = ts.real.add(
             time=ts.iteration, frame=obs["image"][:, -1], state=obs["state"],
             true_state=ts.env.info["true_state"], episode_step=ts.env.info["step"],
             action=action, reward=new_env.reward, cost=new_env.cost, risk=step_risk,
-            bias_var=bias_var, collision=new_env.metrics["collision"], terminal=terminal,
+            regime=noise_model.regime, collision=new_env.metrics["collision"], terminal=terminal,
             valid=valid)
         ret = ts.episode_return + new_env.reward * valid
         finished = new_env.done * valid

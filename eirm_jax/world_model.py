@@ -14,6 +14,11 @@ failure-termination (collision) logit, MBPO's learned termination function.
 - Synthetic transitions (eq. 18): a random member per sample, k-step rollouts under a given
   policy (`sample_next`, `rollout`).
 
+Context. A model built with `context_size` > 0 also reads a context vector (un-normalised, the
+caller scales it): the trainer passes the noise std the localisation source declares for the
+episode, so the learned variance follows the sensor's regime instead of averaging over whatever
+regimes the replay holds.
+
 Target. `target="noisy"` (default) learns the next *noisy* state from the noisy one: the
 per-episode bias cancels in the delta, so the learned variance holds the random noise and the
 ensemble spread the epistemic part, and the bias enters the protection level only through eq. 21.
@@ -24,7 +29,7 @@ the bias as well and eq. 20 counts it twice. The trainer supports both.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from typing import Callable, Optional
 
 import flax.linen as nn
 import jax
@@ -170,6 +175,7 @@ class WorldModelBatch:
     cost: jax.Array  # (N, B) observed cost c_t in {0, 1}
     termination: jax.Array  # (N, B) 1 when the step ended in a collision
     mask: jax.Array  # (N, B) 1 for valid samples
+    context: Optional[jax.Array] = None  # (N, B, C) for a model with context_size C > 0
 
 
 @struct.dataclass
@@ -187,10 +193,16 @@ class EnsembleWorldModel:
     latent_size: int
     action_size: int
     config: WorldModelConfig = WorldModelConfig()
+    context_size: int = 0
+    """Size of an extra, un-normalised input (0: none); see the module doc."""
+
+    @property
+    def normalized_size(self) -> int:
+        return self.state_size + self.latent_size + self.action_size
 
     @property
     def input_size(self) -> int:
-        return self.state_size + self.latent_size + self.action_size
+        return self.normalized_size + self.context_size
 
     @property
     def _net(self) -> _Member:
@@ -206,7 +218,8 @@ class EnsembleWorldModel:
         keys = jax.random.split(rng, self.config.ensemble_size)
         dummy = jnp.zeros((1, self.input_size))
         networks = jax.vmap(lambda k: self._net.init(k, dummy))(keys)
-        return WorldModelParams(networks=networks, input_norm=Normalizer.create(self.input_size),
+        return WorldModelParams(networks=networks,
+                                input_norm=Normalizer.create(self.normalized_size),
                                 output_norm=Normalizer.create(self.state_size))
 
     def init_train_state(self, rng: jax.Array) -> WorldModelTrainState:
@@ -214,28 +227,35 @@ class EnsembleWorldModel:
         return WorldModelTrainState(params=params, opt_state=self.optimizer.init(params.networks),
                                     step=jnp.zeros((), jnp.int32))
 
-    def check_inputs(self, state, latent, action) -> None:
-        for name, x, size in (("state", state, self.state_size), ("latent", latent,
-                              self.latent_size), ("action", action, self.action_size)):
+    def check_inputs(self, state, latent, action, context=None) -> None:
+        named = [("state", state, self.state_size), ("latent", latent, self.latent_size),
+                 ("action", action, self.action_size)]
+        if self.context_size:
+            if context is None:
+                raise ValueError(f"this model reads a context of size {self.context_size}; "
+                                 "pass context=")
+            named.append(("context", context, self.context_size))
+        elif context is not None:
+            raise ValueError("context given to a model built with context_size=0")
+        for name, x, size in named:
             shape = jnp.shape(x)
             if len(shape) == 0 or shape[-1] != size:
                 raise ValueError(f"{name} must have last dimension {size}; got shape {shape}")
         try:
-            jnp.broadcast_shapes(jnp.shape(state)[:-1], jnp.shape(latent)[:-1],
-                                 jnp.shape(action)[:-1])
+            jnp.broadcast_shapes(*[jnp.shape(x)[:-1] for _, x, _ in named])
         except ValueError:
-            raise ValueError(f"batch shapes of state {jnp.shape(state)}, latent "
-                             f"{jnp.shape(latent)} and action {jnp.shape(action)} do not "
-                             "broadcast") from None
+            raise ValueError("batch shapes of " + ", ".join(
+                f"{n} {jnp.shape(x)}" for n, x, _ in named) + " do not broadcast") from None
 
     # ------------------------------------------------------------------ prediction
-    def _inputs(self, params: WorldModelParams, state, latent, action):
-        lead = jnp.broadcast_shapes(state.shape[:-1], latent.shape[:-1], action.shape[:-1])
-        x = jnp.concatenate([jnp.broadcast_to(state, lead + state.shape[-1:]),
-                             jnp.broadcast_to(jax.lax.stop_gradient(latent),
-                                              lead + latent.shape[-1:]),
-                             jnp.broadcast_to(action, lead + action.shape[-1:])], -1)
-        return params.input_norm.normalize(x)
+    def _inputs(self, params: WorldModelParams, state, latent, action, context=None):
+        parts = [state, jax.lax.stop_gradient(latent), action]
+        if self.context_size:
+            parts.append(jnp.asarray(context, jnp.float32))
+        lead = jnp.broadcast_shapes(*[p.shape[:-1] for p in parts])
+        parts = [jnp.broadcast_to(p, lead + p.shape[-1:]) for p in parts]
+        x = params.input_norm.normalize(jnp.concatenate(parts[:3], -1))
+        return jnp.concatenate([x] + parts[3:], -1)
 
     def _denormalize(self, params, mean_n, log_var, logits) -> Prediction:
         out = params.output_norm
@@ -244,9 +264,11 @@ class EnsembleWorldModel:
                           variance=jnp.exp(log_var) * out.std ** 2,
                           cost_probability=p[..., 0], termination_probability=p[..., 1])
 
-    def predict(self, params: WorldModelParams, state, latent, action) -> Prediction:
-        """All members on the same inputs (..., S), (..., L), (..., A) -> (N, ..., S)."""
-        x = self._inputs(params, state, latent, action)
+    def predict(self, params: WorldModelParams, state, latent, action,
+                context=None) -> Prediction:
+        """All members on the same inputs (..., S), (..., L), (..., A) [, (..., C)] ->
+        (N, ..., S)."""
+        x = self._inputs(params, state, latent, action, context)
         mean_n, log_var, logit = jax.vmap(self._net.apply, in_axes=(0, None))(params.networks, x)
         return self._denormalize(params, mean_n, log_var, logit)
 
@@ -255,8 +277,8 @@ class EnsembleWorldModel:
         """Sum over members of the masked Gaussian NLL (eq. 17) + the cross-entropies of the cost
         and termination heads + the log-variance bound penalty."""
         c = self.config
-        x = jax.vmap(self._inputs, in_axes=(None, 0, 0, 0))(params, batch.state, batch.latent,
-                                                            batch.action)  # (N, B, in)
+        x = jax.vmap(self._inputs, in_axes=(None, 0, 0, 0, 0))(
+            params, batch.state, batch.latent, batch.action, batch.context)  # (N, B, in)
         mean_n, log_var, logit = jax.vmap(self._net.apply)(networks, x)
         y = params.output_norm.normalize(batch.delta)
         w = batch.mask / jnp.maximum(jnp.sum(batch.mask, axis=1, keepdims=True), 1.0)  # (N, B)
@@ -297,7 +319,8 @@ class EnsembleWorldModel:
         return jax.random.randint(rng, (self.config.ensemble_size, b), 0, jnp.maximum(size, 1))
 
     # ------------------------------------------------------------------ synthesis (eq. 18)
-    def sample_next(self, params: WorldModelParams, rng: jax.Array, state, latent, action):
+    def sample_next(self, params: WorldModelParams, rng: jax.Array, state, latent, action,
+                    context=None):
         """One synthetic step: a random member per sample draws s^_{t+1} and c_t (eq. 18).
 
         state (B, S), latent (B, L), action (B, A). Returns a dict with `next_state` (B, S),
@@ -305,7 +328,7 @@ class EnsembleWorldModel:
         sampled in {0, 1}, `termination` (B,) sampled in {0, 1}, and `member` (B,).
         """
         k_member, k_eps, k_cost, k_term = jax.random.split(rng, 4)
-        pred = self.predict(params, state, latent, action)  # (N, B, ...)
+        pred = self.predict(params, state, latent, action, context)  # (N, B, ...)
         b = state.shape[0]
         member = jax.random.randint(k_member, (b,), 0, self.config.ensemble_size)
         pick = lambda x: jnp.take_along_axis(x, member[None, :, *([None] * (x.ndim - 2))], 0)[0]
@@ -318,10 +341,12 @@ class EnsembleWorldModel:
                 "cost": cost, "termination": term, "member": member}
 
     def rollout(self, params: WorldModelParams, rng: jax.Array, state, latent,
-                policy: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], horizon: int):
+                policy: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], horizon: int,
+                context=None):
         """k-step synthetic rollouts from (B, S) start states under `policy(rng, state, latent)`.
 
-        The visual latent is held at its start value over the short horizon (the model predicts
+        The visual latent (and the context) is held at its start value over the short horizon
+        (the model predicts
         the low-dimensional state only). Returns a dict of (horizon, B, ...) arrays: `state`,
         `action`, `next_state`, `mean_delta`, `cost_probability`, `cost`, `termination`,
         `member`.
@@ -330,7 +355,7 @@ class EnsembleWorldModel:
         def body(s, k):
             k_pi, k_m = jax.random.split(k)
             a = policy(k_pi, s, latent)
-            out = self.sample_next(params, k_m, s, latent, a)
+            out = self.sample_next(params, k_m, s, latent, a, context)
             return out["next_state"], dict(out, state=s, action=a)
 
         _, traj = jax.lax.scan(body, state, jax.random.split(rng, horizon))

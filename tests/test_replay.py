@@ -29,7 +29,7 @@ def _simulate(rng, steps):
                       state=jnp.full((E, S), t, jnp.float32), true_state=jnp.zeros((E, S)),
                       episode_step=jnp.asarray(ep_step), action=jnp.zeros((E, A)),
                       reward=jnp.full((E,), t, jnp.float32), cost=jnp.zeros(E),
-                      risk=jnp.zeros(E), bias_var=jnp.zeros(E),
+                      risk=jnp.zeros(E), regime=jnp.zeros(E, jnp.int32),
                       collision=jnp.zeros(E), terminal=jnp.zeros(E),
                       valid=jnp.asarray(1.0 - done_next.astype(np.float32)))
         # the step after done is a reset call: next observation starts a new episode
@@ -76,7 +76,7 @@ def test_grouped_sampling_draws_each_group_from_its_envs():
                         state=jnp.tile(jnp.arange(6.0)[:, None], (1, S)) + 100 * t,
                         true_state=jnp.zeros((6, S)), episode_step=jnp.full(6, t, jnp.int32),
                         action=jnp.zeros((6, A)), reward=jnp.zeros(6), cost=jnp.zeros(6),
-                        risk=jnp.zeros(6), bias_var=jnp.zeros(6), collision=jnp.zeros(6),
+                        risk=jnp.zeros(6), regime=jnp.zeros(6, jnp.int32), collision=jnp.zeros(6),
                         terminal=jnp.zeros(6), valid=jnp.ones(6))
     row, env, mask = buf6.sample_index(jax.random.PRNGKey(0), 3, 40)
     tr = buf6.gather_grouped(3, row, env, mask)
@@ -131,7 +131,7 @@ def test_n_step_samples_match_a_python_reference():
                       state=jnp.full((envs, S), t, jnp.float32), true_state=jnp.zeros((envs, S)),
                       episode_step=jnp.asarray(ep), action=jnp.zeros((envs, A)),
                       reward=jnp.asarray(reward, jnp.float32), cost=jnp.zeros(envs),
-                      risk=jnp.asarray(risk, jnp.float32), bias_var=jnp.zeros(envs),
+                      risk=jnp.asarray(risk, jnp.float32), regime=jnp.zeros(envs, jnp.int32),
                       collision=jnp.asarray(collision, jnp.float32),
                       terminal=jnp.asarray(terminal, jnp.float32),
                       valid=jnp.asarray(valid, jnp.float32))
