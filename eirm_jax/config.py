@@ -255,7 +255,9 @@ def deferred_validation():
         _DEFERRED[0] = False
 
 
-def _fail(field: str, value, allowed: str):
+def refuse(field: str, value, allowed: str):
+    """Raises the one-line ValueError of every refused flag: `--field=value is invalid;
+    allowed: ...` (the package's single error form)."""
     raise ValueError(f"--{field.replace('_', '-')}={value!r} is invalid; allowed: {allowed}")
 
 
@@ -264,40 +266,40 @@ def validate(c: TrainConfig) -> None:
     import envs  # the registry (loads MuJoCo); validation needs the scene names
 
     if c.scene not in envs.registered():
-        _fail("scene", c.scene, ", ".join(envs.registered()))
+        refuse("scene", c.scene, ", ".join(envs.registered()))
     if c.algo not in ALGOS:
-        _fail("algo", c.algo, ", ".join(ALGOS))
+        refuse("algo", c.algo, ", ".join(ALGOS))
     if c.noise not in noise_lib.PRESET_NAMES:
-        _fail("noise", c.noise, ", ".join(noise_lib.PRESET_NAMES))
+        refuse("noise", c.noise, ", ".join(noise_lib.PRESET_NAMES))
     if c.inject != "off" and c.inject not in noise_lib.PRESET_NAMES:
-        _fail("inject", c.inject, "off, " + ", ".join(noise_lib.PRESET_NAMES))
+        refuse("inject", c.inject, "off, " + ", ".join(noise_lib.PRESET_NAMES))
     w = c.inject_window
     if (not isinstance(w, tuple) or len(w) != 2 or not all(isinstance(x, (int, float)) for x in w)
             or not 0 <= w[0] <= w[1] <= 1):
-        _fail("inject_window", w, "two fractions 0 <= start <= end <= 1")
+        refuse("inject_window", w, "two fractions 0 <= start <= end <= 1")
     levels = [v for v in c.eval_noise.split(",") if v] if isinstance(c.eval_noise, str) else []
     if not levels or any(v not in noise_lib.PRESET_NAMES for v in levels):
-        _fail("eval_noise", c.eval_noise,
+        refuse("eval_noise", c.eval_noise,
               "comma-separated regimes from " + ", ".join(noise_lib.PRESET_NAMES))
     if c.bias_source != "declared" and c.bias_source not in noise_lib.PRESET_NAMES:
-        _fail("bias_source", c.bias_source, "declared, " + ", ".join(noise_lib.PRESET_NAMES))
+        refuse("bias_source", c.bias_source, "declared, " + ", ".join(noise_lib.PRESET_NAMES))
     if not envs.scene_spec(c.scene).training and not c.train_on_held_out:
-        _fail("scene", c.scene, "a training scene (" + ", ".join(
+        refuse("scene", c.scene, "a training scene (" + ", ".join(
             n for n in envs.registered() if envs.scene_spec(n).training)
             + f"); {c.scene} is held out for zero-shot tests (--train-on-held-out to insist)")
     if c.risk_form not in RISK_FORMS:
-        _fail("risk_form", c.risk_form, ", ".join(RISK_FORMS))
+        refuse("risk_form", c.risk_form, ", ".join(RISK_FORMS))
     if c.encoder_dtype not in (None, "float32", "bfloat16"):
-        _fail("encoder_dtype", c.encoder_dtype, "float32, bfloat16")
+        refuse("encoder_dtype", c.encoder_dtype, "float32, bfloat16")
     if c.model_target not in ("noisy", "true"):
-        _fail("model_target", c.model_target, "noisy, true")
+        refuse("model_target", c.model_target, "noisy, true")
     if c.seeds is not None:
         try:
             seeds = [int(s) for s in c.seeds.split(",")]
         except ValueError:
-            _fail("seeds", c.seeds, "comma-separated integers, e.g. 0,1,2")
+            refuse("seeds", c.seeds, "comma-separated integers, e.g. 0,1,2")
         if len(set(seeds)) != len(seeds) or not seeds:
-            _fail("seeds", c.seeds, "distinct comma-separated integers")
+            refuse("seeds", c.seeds, "distinct comma-separated integers")
     positive = ("total_steps", "num_envs", "image_height", "image_width",
                 "checkpoint_every", "iterations_per_chunk", "updates_per_iteration",
                 "batch_size", "model_batch_size", "buffer_size", "virtual_buffer_size",
@@ -306,48 +308,48 @@ def validate(c: TrainConfig) -> None:
     for f in positive:
         v = getattr(c, f)
         if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v <= 0):
-            _fail(f, v, "a positive integer")
+            refuse(f, v, "a positive integer")
     for f in ("eval_every", "eval_episodes", "warmup_steps", "model_updates_per_iteration", "seed",
               "augment_pad"):
         v = getattr(c, f)
         if v is None and f in ("warmup_steps", "augment_pad"):
             continue
         if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-            _fail(f, v, "an integer >= 0")
+            refuse(f, v, "an integer >= 0")
     for f in ("actor_lr", "critic_lr", "model_lr", "alpha_lr", "dual_lr", "init_alpha"):
         if not getattr(c, f) > 0:
-            _fail(f, getattr(c, f), "> 0")
+            refuse(f, getattr(c, f), "> 0")
     for f in ("gamma", "cost_gamma"):
         if not 0 < getattr(c, f) < 1:
-            _fail(f, getattr(c, f), "0 < value < 1")
+            refuse(f, getattr(c, f), "0 < value < 1")
     if not 0 < c.tau <= 1:
-        _fail("tau", c.tau, "0 < tau <= 1")
+        refuse("tau", c.tau, "0 < tau <= 1")
     if not 0 <= c.lam <= 1:
-        _fail("lam", c.lam, "0 <= value <= 1")
+        refuse("lam", c.lam, "0 <= value <= 1")
     if c.real_ratio is not None:
         if not 0 <= c.real_ratio <= 1:
-            _fail("real_ratio", c.real_ratio, "0 <= value <= 1")
+            refuse("real_ratio", c.real_ratio, "0 <= value <= 1")
         if c.algo == "mbpo" and c.real_ratio == 1:
-            _fail("real_ratio", c.real_ratio, "< 1 with --algo mbpo (it trains on model rollouts)")
+            refuse("real_ratio", c.real_ratio, "< 1 with --algo mbpo (it trains on model rollouts)")
     if not 0 < c.eta < 1:
-        _fail("eta", c.eta, "0 < eta < 1")
+        refuse("eta", c.eta, "0 < eta < 1")
     if c.time_limit_s is not None and not c.time_limit_s > 0:
-        _fail("time_limit_s", c.time_limit_s, "> 0")
+        refuse("time_limit_s", c.time_limit_s, "> 0")
     if c.alert_limit is not None and not c.alert_limit > 0:
-        _fail("alert_limit", c.alert_limit, "> 0")
+        refuse("alert_limit", c.alert_limit, "> 0")
     if not 0 <= c.epsilon <= 1:
-        _fail("epsilon", c.epsilon, "0 <= epsilon <= 1")
+        refuse("epsilon", c.epsilon, "0 <= epsilon <= 1")
     if c.beta_init < 0:
-        _fail("beta_init", c.beta_init, ">= 0")
+        refuse("beta_init", c.beta_init, ">= 0")
     if c.ensemble_size < 2:
-        _fail("ensemble_size", c.ensemble_size, ">= 2")
+        refuse("ensemble_size", c.ensemble_size, ">= 2")
     if c.shield and c.algo not in EIRM_FAMILY + ("smbpo",):
-        _fail("shield", c.shield, "only with a model-based constrained algo "
+        refuse("shield", c.shield, "only with a model-based constrained algo "
               "(eirm, eirm_wo_nu, eirm_wo_eu, smbpo)")
     for f in ("model_hidden", "hidden_sizes", "channels"):
         v = getattr(c, f)
         if v is not None and (not v or any((not isinstance(x, int)) or x <= 0 for x in v)):
-            _fail(f, v, "a non-empty tuple of positive integers")
+            refuse(f, v, "a non-empty tuple of positive integers")
 
 
 def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:

@@ -144,11 +144,11 @@ def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> 
 
 
 def _names(flag: str, value: str, allowed) -> list[str]:
-    from eirm_jax.config import _fail
+    from eirm_jax.config import refuse
 
     names = [v for v in value.split(",") if v]
     if not names or any(v not in allowed for v in names):
-        _fail(flag, value, f"comma-separated names from {', '.join(allowed)}")
+        refuse(flag, value, f"comma-separated names from {', '.join(allowed)}")
     return names
 
 
@@ -160,12 +160,11 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
     from envs import noise as noise_lib
     from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
                                      write_text_atomic)
-    from eirm_jax.config import TrainConfig, _fail
-    from eirm_jax.train import build
-    from eirm_jax.trainer import Trainer
+    from eirm_jax.config import TrainConfig, refuse
+    from eirm_jax.trainer import Trainer, build
 
     if not isinstance(ec.episodes, int) or ec.episodes <= 0:
-        _fail("episodes", ec.episodes, "a positive integer")
+        refuse("episodes", ec.episodes, "a positive integer")
     noises = _names("noise", ec.noise, noise_lib.PRESET_NAMES)
     run_dir = pathlib.Path(ec.run)
     cfg_path, ckpt_dir = run_dir / "config.json", run_dir / "checkpoints"

@@ -153,36 +153,6 @@ def plot_curves(rows: list[dict], path: pathlib.Path, title: str,
     plt.close(fig)
 
 
-def build(trainer, seeds, devices: Optional[int] = None):
-    """Jitted `init(keys)` and `chunk(state)` over a ("data",) mesh of `devices` devices (default
-    all), with the state's shardings. The program is the same for any number of devices."""
-    import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    available = jax.devices()
-    n = devices or len(available)
-    if n > len(available):
-        raise ValueError(f"--devices={n} is invalid; allowed: 1 to {len(available)} "
-                         f"(the devices jax sees: {len(available)})")
-    if trainer.groups % n:
-        raise ValueError(
-            f"--devices={n} is invalid; allowed: a divisor of {trainer.groups}, the replay group "
-            "count gcd(num_envs, real/virtual batch, rollout batch, ensemble batch)")
-    mesh = Mesh(np.array(available[:n]), ("data",))
-    multi = len(seeds) > 1
-    init_fn = jax.vmap(trainer.init) if multi else trainer.init
-    chunk_fn = jax.vmap(trainer.chunk) if multi else trainer.chunk
-    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
-    keys = keys if multi else keys[0]
-    specs = trainer.partition_specs(jax.eval_shape(init_fn, keys), seed_axis=multi)
-    shardings = jax.tree.map(lambda sp: NamedSharding(mesh, sp), specs)
-    replicated = NamedSharding(mesh, PartitionSpec())
-    init = jax.jit(init_fn, out_shardings=shardings)
-    chunk = jax.jit(chunk_fn, in_shardings=(shardings,), out_shardings=(shardings, replicated),
-                    donate_argnums=0)
-    return init, chunk, keys, mesh
-
-
 def run(config, log=print) -> dict:
     """Trains with a (possibly unresolved) `TrainConfig`; returns a summary dict."""
     import jax
@@ -190,7 +160,7 @@ def run(config, log=print) -> dict:
     from eirm_jax.checkpoint import CheckpointError, Checkpointer, load_config_json, write_text_atomic
     from eirm_jax.config import resolve
     from eirm_jax.evaluate import evaluate_seeds, make_evaluator
-    from eirm_jax.trainer import Trainer
+    from eirm_jax.trainer import Trainer, build
 
     backend = jax.default_backend()
     config, notes = resolve(config, backend)
@@ -302,7 +272,7 @@ def run(config, log=print) -> dict:
                     + (f", {config.inject} injected" if window else ""), window)
     summary = {"out": str(out), "chunks": chunk_index, "rows": len(rows), "metrics": rows,
                "train_loop_s": time.perf_counter() - t_loop,
-               "chunk_compilations": chunk._cache_size(),
+               "chunk_compilations": trainer.traces["chunk"],
                "first_chunk_s": compile_s, "total_s": time.perf_counter() - t0,
                "final_eval": final_eval}
     return summary

@@ -25,8 +25,11 @@ dimensions. The host (eirm_jax.train) only logs, evaluates and checkpoints betwe
 
 from __future__ import annotations
 
+import collections
 import math
 from typing import Any, Optional
+
+import numpy as np
 
 import jax
 import jax.numpy as jnp
@@ -84,6 +87,7 @@ class Trainer:
             raise ValueError(f"Trainer needs a resolved config (eirm_jax.config.resolve); "
                              f"unset: {unresolved}")
         self.config = c = config
+        self.traces = collections.Counter()  # how often each jitted entry point was traced
         self.env = envs.AutoReset(envs.make(
             c.scene, image_height=c.image_height, image_width=c.image_width, noise=c.noise))
         self.base_env = self.env.env
@@ -201,7 +205,7 @@ class Trainer:
     def eirm_from_pl(self, pl, cost):
         """EIRM (eq. 25, the configured form) of given PL and cost c_t."""
         c = self.config
-        return im._eirm_risk(pl, cost, c.alert_limit, c.lam, self.k_conf, c.risk_form)
+        return im.eirm_risk(pl, cost, c.alert_limit, c.lam, c.risk_form, self.k_conf)
 
     # ------------------------------------------------------------------ acting
     def act(self, params: AgentParams, model_params, obs, rng, deterministic: bool,
@@ -554,4 +558,34 @@ class Trainer:
 
     def chunk(self, ts: TrainState):
         """`iterations_per_chunk` iterations in one `lax.scan`; per-iteration metrics stacked."""
+        self.traces["chunk"] += 1  # runs once per trace: counts the chunk's compilations
         return jax.lax.scan(self.iteration, ts, None, length=self.config.iterations_per_chunk)
+
+
+def build(trainer, seeds, devices: Optional[int] = None):
+    """Jitted `init(keys)` and `chunk(state)` over a ("data",) mesh of `devices` devices (default
+    all), with the state's shardings. The program is the same for any number of devices."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    available = jax.devices()
+    n = devices or len(available)
+    if n > len(available):
+        raise ValueError(f"--devices={n} is invalid; allowed: 1 to {len(available)} "
+                         f"(the devices jax sees: {len(available)})")
+    if trainer.groups % n:
+        raise ValueError(
+            f"--devices={n} is invalid; allowed: a divisor of {trainer.groups}, the replay group "
+            "count gcd(num_envs, real/virtual batch, rollout batch, ensemble batch)")
+    mesh = Mesh(np.array(available[:n]), ("data",))
+    multi = len(seeds) > 1
+    init_fn = jax.vmap(trainer.init) if multi else trainer.init
+    chunk_fn = jax.vmap(trainer.chunk) if multi else trainer.chunk
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
+    keys = keys if multi else keys[0]
+    specs = trainer.partition_specs(jax.eval_shape(init_fn, keys), seed_axis=multi)
+    shardings = jax.tree.map(lambda sp: NamedSharding(mesh, sp), specs)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    init = jax.jit(init_fn, out_shardings=shardings)
+    chunk = jax.jit(chunk_fn, in_shardings=(shardings,), out_shardings=(shardings, replicated),
+                    donate_argnums=0)
+    return init, chunk, keys, mesh

@@ -37,8 +37,8 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
         jax.default_backend())
     trainer = Trainer(cfg)
     t0 = time.perf_counter()
-    if devices or seeds > 1:  # sharded over a mesh (eirm_jax.train.build); seeds vmapped
-        from eirm_jax.train import build
+    if devices or seeds > 1:  # sharded over a mesh (eirm_jax.trainer.build); seeds vmapped
+        from eirm_jax.trainer import build
 
         init, chunk_fn, keys, _ = build(trainer, tuple(range(seeds)), devices)
         state = jax.block_until_ready(init(keys))
@@ -90,9 +90,9 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
 
 
 def sharding_overhead(algo, num_envs, iterations, chunks, height, width, scene):
-    """Issue 5: the same chunk jitted plainly and through eirm_jax.train.build(devices=1), timed
+    """Issue 5: the same chunk jitted plainly and through eirm_jax.trainer.build(devices=1), timed
     alternately in one process; ratio > 1 means the sharded path is slower."""
-    from eirm_jax.train import build
+    from eirm_jax.trainer import build
 
     cfg, _ = resolve(TrainConfig(
         scene=scene, algo=algo, noise="high", num_envs=num_envs, image_height=height,

@@ -59,3 +59,66 @@ def test_readme_monitor_example_runs():
                          text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("(64,)")
+
+
+def test_envs_never_import_the_learner():
+    """The world (envs) sits below the learner (eirm_jax): importing it loads no eirm_jax."""
+    code = ("import sys, envs, envs.noise; "
+            "print([m for m in sys.modules if m.startswith('eirm_jax')])")
+    out = subprocess.run([sys.executable, "-c", code], cwd=str(REPO), capture_output=True,
+                         text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def _imports(path: pathlib.Path, package_names) -> set:
+    """Project modules a file imports (at any depth: function-level imports count too)."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        else:
+            continue
+        found |= {n for n in names if n.split(".")[0] in package_names}
+    return found
+
+
+def test_no_import_cycles():
+    """Module-level and function-level imports between the project's modules form no cycle
+    (train and evaluate, trainer and config, envs and eirm_jax ...)."""
+    packages = ("envs", "eirm_jax")
+    modules = {}
+    for pkg in packages:
+        for f in (REPO / pkg).glob("*.py"):
+            name = pkg if f.stem == "__init__" else f"{pkg}.{f.stem}"
+            modules[name] = f
+    graph = {}
+    for name, f in modules.items():
+        deps = {d if d in modules else d.rsplit(".", 1)[0] for d in _imports(f, packages)}
+        # a package's own __init__ is not a dependency of its modules for this check
+        graph[name] = {d for d in deps if d in modules and d != name
+                       and not (d in packages and name.startswith(d + "."))}
+    if "eirm_jax" in graph:  # envs must not reach the learner at all
+        assert not any(d.startswith("eirm_jax") for n in graph if n.startswith("envs")
+                       for d in graph[n])
+    state, stack = {}, []
+
+    def visit(node):
+        state[node] = "open"
+        stack.append(node)
+        for dep in sorted(graph[node]):
+            if state.get(dep) == "open":
+                cycle = stack[stack.index(dep):] + [dep]
+                raise AssertionError("import cycle: " + " -> ".join(cycle))
+            if dep not in state:
+                visit(dep)
+        stack.pop()
+        state[node] = "done"
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node)

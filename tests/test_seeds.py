@@ -7,7 +7,7 @@ import jax
 import numpy as np
 
 from eirm_jax.config import TrainConfig, resolve
-from eirm_jax.train import build
+from eirm_jax.trainer import build
 from eirm_jax.trainer import Trainer
 
 CONFIG = dict(scene="office", algo="eirm", noise="normal", inject="off", image_height=8,

@@ -16,7 +16,7 @@ SCRIPT = textwrap.dedent("""
     assert len(jax.devices()) == 8, jax.devices()
     from eirm_jax.checkpoint import Checkpointer
     from eirm_jax.config import TrainConfig, resolve
-    from eirm_jax.train import build
+    from eirm_jax.trainer import build
     from eirm_jax.trainer import Trainer
 
     cfg, _ = resolve(TrainConfig(
