@@ -22,6 +22,7 @@ from eirm_jax.integrity import (
     monitor,
     noise_variance,
     protection_level,
+    shield,
 )
 from eirm_jax.world_model import (
     EnsembleWorldModel,
@@ -38,5 +39,5 @@ __all__ = [
     "RISK_FORMS", "WorldModelBatch", "WorldModelConfig", "WorldModelParams",
     "WorldModelTrainState", "bias_variance", "dual_update", "eirm_risk", "epistemic_variance",
     "integrity_risk_probability", "k_conf", "monitor", "noise_variance",
-    "protection_level",
+    "protection_level", "shield",
 ]

@@ -15,12 +15,11 @@ import json
 from typing import Optional
 
 from envs import noise as noise_lib
+from eirm_jax.algorithms import ALGORITHMS, Algorithm
+from eirm_jax.algorithms import NAMES as ALGORITHM_NAMES
 from eirm_jax.integrity import RISK_FORMS
 
-ALGOS = ("sac", "sac_lag", "mbpo", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
-MODEL_BASED = ("mbpo", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
-CONSTRAINED = ("sac_lag", "smbpo", "eirm", "eirm_wo_nu", "eirm_wo_eu")
-EIRM_FAMILY = ("eirm", "eirm_wo_nu", "eirm_wo_eu")
+ALGOS = ALGORITHM_NAMES  # the table of eirm_jax.algorithms
 
 # What a run shrinks to without a GPU (only fields the user left unset). XLA's CPU convolutions
 # make a paper-size update take about 0.4 s on two cores, so the CPU preset is smaller in every
@@ -47,7 +46,8 @@ class TrainConfig:
     scene: str = "office"
     """Registered scene to train in (envs.registered())."""
     algo: str = "eirm"
-    """sac | sac_lag | mbpo | smbpo | eirm | eirm_wo_nu | eirm_wo_eu."""
+    """sac | sac_lag | mbpo | smbpo | eirm | eirm_wo_nu | eirm_wo_eu (the table of
+    eirm_jax/algorithms.py: world model, PL terms, constraint, shield, real/virtual mix)."""
     noise: str = "normal"
     """Training odometry-noise regime (Table I: normal or high, or level0-2) of every episode
     outside the injection window."""
@@ -214,12 +214,17 @@ class TrainConfig:
         return tuple(int(s) for s in self.seeds.split(","))
 
     @property
+    def method(self) -> Algorithm:
+        """The algorithm's row of eirm_jax.algorithms.ALGORITHMS."""
+        return ALGORITHMS[self.algo]
+
+    @property
     def model_based(self) -> bool:
-        return self.algo in MODEL_BASED
+        return self.method.world_model
 
     @property
     def constrained(self) -> bool:
-        return self.algo in CONSTRAINED
+        return self.method.constrained
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
@@ -329,8 +334,9 @@ def validate(c: TrainConfig) -> None:
     if c.real_ratio is not None:
         if not 0 <= c.real_ratio <= 1:
             refuse("real_ratio", c.real_ratio, "0 <= value <= 1")
-        if c.algo == "mbpo" and c.real_ratio == 1:
-            refuse("real_ratio", c.real_ratio, "< 1 with --algo mbpo (it trains on model rollouts)")
+        if c.method.real_ratio < 1 and c.real_ratio == 1:
+            refuse("real_ratio", c.real_ratio,
+                   f"< 1 with --algo {c.algo} (it trains on model rollouts)")
     if not 0 < c.eta < 1:
         refuse("eta", c.eta, "0 < eta < 1")
     if c.time_limit_s is not None and not c.time_limit_s > 0:
@@ -343,9 +349,9 @@ def validate(c: TrainConfig) -> None:
         refuse("beta_init", c.beta_init, ">= 0")
     if c.ensemble_size < 2:
         refuse("ensemble_size", c.ensemble_size, ">= 2")
-    if c.shield and c.algo not in EIRM_FAMILY + ("smbpo",):
-        refuse("shield", c.shield, "only with a model-based constrained algo "
-              "(eirm, eirm_wo_nu, eirm_wo_eu, smbpo)")
+    if c.shield and not c.method.shield_allowed:
+        refuse("shield", c.shield, "only with " + ", ".join(
+            a.name for a in ALGORITHMS.values() if a.shield_allowed))
     for f in ("model_hidden", "hidden_sizes", "channels"):
         v = getattr(c, f)
         if v is not None and (not v or any((not isinstance(x, int)) or x <= 0 for x in v)):
@@ -372,9 +378,9 @@ def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:
     if c.alert_limit is None:
         fills["alert_limit"] = envs.scene_spec(c.scene).alert_limit
     if c.shield is None:
-        fills["shield"] = c.algo in EIRM_FAMILY
+        fills["shield"] = c.method.shield_default
     if c.real_ratio is None:
-        fills["real_ratio"] = 0.5 if c.algo == "mbpo" else 1.0
+        fills["real_ratio"] = c.method.real_ratio
     if c.out is None:
         seeds = c.seeds.replace(",", "-") if c.seeds else str(c.seed)
         fills["out"] = f"runs/{c.scene}-{c.algo}-s{seeds}"

@@ -207,6 +207,32 @@ def dual_update(beta, mean_eirm, epsilon, lr) -> jax.Array:
     return _dual_update(beta, mean_eirm, epsilon, lr)
 
 
+# --------------------------------------------------------------------------- the shield
+@jax.jit
+def _shield(eirm, q, epsilon):
+    allowed = eirm <= epsilon
+    best = jnp.argmax(jnp.where(allowed, q, -jnp.inf), axis=-1)
+    safest = jnp.argmin(eirm, axis=-1)
+    choice = jnp.where(allowed[..., 0], 0, jnp.where(allowed.any(-1), best, safest))
+    return choice, ~allowed.any(-1)
+
+
+def shield(eirm, q, epsilon):
+    """The runtime shield's choice among K candidate actions (paper Sec. II-A: only actions that
+    meet the constraint run). Candidates lie on the last axis; candidate 0 is the policy's own.
+
+    Returns (choice, infeasible): candidate 0 if its EIRM <= epsilon; otherwise the best-valued
+    (highest q) candidate within the constraint; otherwise, when none is allowed, the least
+    risky one, with `infeasible` set. Keeping the default whenever it is allowed leaves SAC's
+    exploration alone (NOTES.md item 11).
+    """
+    if jnp.shape(eirm) != jnp.shape(q) or jnp.ndim(eirm) < 1:
+        raise ValueError(f"eirm {jnp.shape(eirm)} and q {jnp.shape(q)} must have the same "
+                         "shape, candidates last")
+    _check("epsilon", epsilon, lambda v: (v >= 0) & (v <= 1), "0 <= epsilon <= 1")
+    return _shield(eirm, q, epsilon)
+
+
 # --------------------------------------------------------------------------- the monitor
 @struct.dataclass
 class IntegrityReport:

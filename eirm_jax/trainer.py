@@ -37,10 +37,11 @@ import optax
 from flax import struct
 
 import envs
+from envs.nav_env import reached_goal, task_reward
 from eirm_jax import integrity as im
 from eirm_jax import losses
 from envs import noise as noise_lib
-from eirm_jax.config import EIRM_FAMILY, TrainConfig
+from eirm_jax.config import TrainConfig
 from eirm_jax.networks import AgentParams, make_networks, random_shift
 from eirm_jax.replay import PER_ENV_FIELDS, RealBuffer, Transitions, VirtualBuffer, concat
 from eirm_jax.world_model import (
@@ -121,15 +122,16 @@ class Trainer:
         self.base_regime = noise_lib.regime_index(c.noise)
         self.inject_regime = noise_lib.regime_index(c.inject) if c.injecting else self.base_regime
         # the monitor's terms per algorithm (SPEC section 6-7)
-        self.use_bias = c.algo in EIRM_FAMILY
+        method = c.method  # the algorithm's row of eirm_jax.algorithms
+        self.use_bias = method.bias_term
         self.assumed_bias_var = None  # eq. 21 from a fixed interval (--bias-source <regime>)
         if c.bias_source != "declared":
             lo, hi = noise_lib.preset(c.bias_source).bias_range(
                 self.base_env.config.random_bias_sign)
             pos = noise_lib.POSITION
             self.assumed_bias_var = float(im.bias_variance(lo[pos], hi[pos]))
-        self.use_noise = c.algo in ("eirm", "eirm_wo_eu")
-        self.use_epistemic = c.algo in ("eirm", "eirm_wo_nu", "smbpo")
+        self.use_noise = method.noise_term
+        self.use_epistemic = method.epistemic_term
         self.k_conf = float(im.k_conf(c.eta))
         self.n_real = (c.batch_size if not c.model_based
                        else max(1, round(c.batch_size * c.real_ratio)))
@@ -243,16 +245,13 @@ class Trainer:
             q = jnp.min(self.nets.critic.apply(
                 params.critic, jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]),
                 cands), axis=0)
-            allowed = rep.eirm <= c.epsilon
-            best = jnp.argmax(jnp.where(allowed, q, -jnp.inf), axis=1)
-            safest = jnp.argmin(rep.eirm, axis=1)
-            choice = jnp.where(allowed[:, 0], 0, jnp.where(allowed.any(1), best, safest))
+            choice, infeasible = im.shield(rep.eirm, q, c.epsilon)
             if explore_uniform is not None:
                 choice = jnp.where(explore_uniform, 0, choice)
             action = jnp.take_along_axis(cands, choice[:, None, None], 1)[:, 0]
             chosen = jax.tree.map(lambda x: jnp.take_along_axis(x, choice[:, None], 1)[:, 0], rep)
             info.update(report=chosen, shield_override=(choice != 0).astype(jnp.float32),
-                        shield_infeasible=(~allowed.any(1)).astype(jnp.float32))
+                        shield_infeasible=infeasible.astype(jnp.float32))
         else:
             action = default
             if self.model is not None:
@@ -321,14 +320,13 @@ class Trainer:
                 nxt_true, dd_now = out["next_state"], s_true[:, 0]
                 nxt = nxt_true + offset
             cmd = jax.vmap(self.base_env.commands)(a)
-            progress = cfg.progress_weight * (dd_now - mean_next_dd) * d_max
-            control = cmd[:, 0] - cfg.turn_weight * jnp.abs(cmd[:, 1])
-            success = (nxt_true[:, 0] * d_max <= cfg.success_radius) & (out["termination"] < 0.5)
-            reward = (progress + control + jnp.where(success, cfg.success_reward, 0.0)
-                      + out["termination"] * cfg.collision_reward)
+            # the env's own success rule and reward (envs.nav_env), on the model's prediction
+            success = reached_goal(cfg, nxt_true[:, 0] * d_max, out["termination"] > 0.5)
+            reward, _ = task_reward(cfg, dd_now * d_max, mean_next_dd * d_max, cmd, success,
+                                    out["termination"])
             terminal = jnp.maximum(success.astype(jnp.float32), out["termination"])
             keep = alive * jnp.where(source_ended > 0, terminal, 1.0)
-            if c.constrained:  # the constraint signal with the predicted cost as its c_t
+            if c.method.constraint == "risk":  # with the predicted cost as its c_t
                 pl = self.report(mparams, s, z, a, noise_model).protection_level
                 risk = self.eirm_from_pl(pl, out["cost_probability"])
             else:
@@ -466,9 +464,9 @@ class Trainer:
         # (eirm family, smbpo), else the env cost; stored, as a reward is, for the cost critic
         if c.model_based:
             rep = info["report"]
-            step_risk = self.eirm_from_pl(rep.protection_level, new_env.cost)
-        else:
-            step_risk = new_env.cost
+            step_eirm = self.eirm_from_pl(rep.protection_level, new_env.cost)
+        # "env_cost" (sac_lag) stores c; unconstrained algorithms store it and never read it
+        step_risk = step_eirm if c.method.constraint == "risk" else new_env.cost
         real = ts.real.add(
             time=ts.iteration, frame=obs["image"][:, -1], state=obs["state"],
             true_state=ts.env.info["true_state"], episode_step=ts.env.info["step"],
@@ -494,7 +492,7 @@ class Trainer:
         if c.model_based:
             metrics.update(pl_mean=losses.masked_mean(rep.protection_level, valid),
                            alert_rate=losses.masked_mean(rep.alert.astype(jnp.float32), valid),
-                           eirm_mean=losses.masked_mean(step_risk, valid),
+                           eirm_mean=losses.masked_mean(step_eirm, valid),
                            predicted_cost=losses.masked_mean(rep.cost, valid))
             if c.shield:
                 metrics.update(shield_override=losses.masked_mean(info["shield_override"], valid),

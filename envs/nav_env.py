@@ -164,6 +164,30 @@ def mount_position(x, y, yaw, offset) -> jax.Array:
                       offset[2]])
 
 
+def reached_goal(config: "EnvConfig", distance, collision) -> jax.Array:
+    """The success rule: within `success_radius` of the goal (true distance) without a
+    collision. The env step and the model rollouts both use it."""
+    return (distance <= config.success_radius) & ~jnp.asarray(collision, bool)
+
+
+def task_reward(config: "EnvConfig", prev_distance, distance, command, success, collision):
+    """Eq. 10-14: r = a_p (d_{t-1} - d_t) + (v - a_c |w|) + C1 [success] + C2 [collision].
+
+    The one reward of the task, for the env step and the synthetic rollouts alike; `collision`
+    may be a probability (a model's expected penalty). Returns (total, terms) with the terms
+    keyed as the env's `metrics["reward/<term>"]`."""
+    progress = config.progress_weight * (prev_distance - distance)
+    control = command[..., 0] - config.turn_weight * jnp.abs(command[..., 1])
+    # explicit dtypes: a weakly typed leaf in the state would make a checkpoint-restored
+    # state (always strongly typed) compile anew
+    r_success = jnp.where(success, config.success_reward, 0.0).astype(jnp.float32)
+    r_collision = (jnp.asarray(collision, jnp.float32) * config.collision_reward
+                   ).astype(jnp.float32)
+    terms = {"progress": progress, "control": control, "success": r_success,
+             "collision": r_collision}
+    return (progress + control + r_success + r_collision).astype(jnp.float32), terms
+
+
 def wrap_angle(a: jax.Array) -> jax.Array:
     """Wraps to (-pi, pi]."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
@@ -338,7 +362,7 @@ class NavEnv:
 
         goal = info["goal"]
         distance = jnp.linalg.norm(goal - position)
-        success = (distance <= cfg.success_radius) & ~collision
+        success = reached_goal(cfg, distance, collision)
 
         # noisy odometry (eq. 15) and the goal features from it (eq. 6-8)
         noisy = noise_lib.add_noise(k_odo, jnp.stack([x, y, v, w]), info["noise"])
@@ -357,25 +381,15 @@ class NavEnv:
                 shifted = jnp.concatenate([prev_image[1:], frame[None]], 0)
                 obs["image"] = jnp.where(fresh, restart, shifted)
 
-        # reward (eq. 10-14)
-        progress = cfg.progress_weight * (info["prev_distance"] - distance)
-        command = info["command"]
-        control = command[0] - cfg.turn_weight * jnp.abs(command[1])
-        # explicit dtypes: a weakly typed leaf in the state would make a checkpoint-restored
-        # state (always strongly typed) compile anew
-        r_success = jnp.where(success, cfg.success_reward, 0.0).astype(jnp.float32)
-        r_collision = jnp.where(collision, cfg.collision_reward, 0.0).astype(jnp.float32)
-        reward = progress + control + r_success + r_collision
+        reward, terms = task_reward(cfg, info["prev_distance"], distance, info["command"],
+                                    success, collision)  # eq. 10-14
 
         terminated = success | collision
         truncated = (info["step"] >= cfg.max_steps) & ~terminated
         info["truncation"] = truncated.astype(jnp.float32)
         done = (terminated | truncated).astype(jnp.float32)
         metrics = {
-            "reward/progress": progress,
-            "reward/control": control,
-            "reward/success": r_success,
-            "reward/collision": r_collision,
+            **{f"reward/{k}": v for k, v in terms.items()},
             "success": success.astype(jnp.float32),
             "collision": collision.astype(jnp.float32),
             "goal_distance": distance,
@@ -384,7 +398,7 @@ class NavEnv:
             "true_position": position,
             "noisy_position": noisy[:2],
         }
-        return State(data=data, obs=obs, reward=reward.astype(jnp.float32), cost=cost,
+        return State(data=data, obs=obs, reward=reward, cost=cost,
                      done=done, metrics=metrics, info=info)
 
     def state_vector(self, position, yaw, v, w, goal) -> jax.Array:

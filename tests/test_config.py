@@ -36,3 +36,55 @@ def test_bfloat16_encoder_matches_float32():
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))  # float32 gradients
     a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)]) for g in (g32, g16))
     assert np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.99
+
+
+def test_the_algorithm_table_is_the_only_place_that_names_algorithms():
+    """Outside eirm_jax/algorithms.py no code compares against an algorithm's name: every
+    property (world model, PL terms, constraint, shield, data mix) comes from the table."""
+    import ast
+    import pathlib
+
+    from eirm_jax.algorithms import ALGORITHMS
+
+    root = pathlib.Path(__file__).resolve().parent.parent / "eirm_jax"
+    offenders = []
+    for f in sorted(root.glob("*.py")):
+        if f.name == "algorithms.py":
+            continue
+        tree = ast.parse(f.read_text())
+        docstrings = {id(n.value) for n in ast.walk(tree) if isinstance(n, ast.Expr)
+                      and isinstance(n.value, ast.Constant) and isinstance(n.value.value, str)}
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Constant) and node.value in ALGORITHMS
+                    and id(node) not in docstrings):
+                offenders.append(f"{f.name}:{node.lineno} {node.value!r}")
+    # the one exception: the default of TrainConfig.algo
+    assert offenders == ["config.py:%d 'eirm'" % _default_line()], offenders
+
+
+def _default_line():
+    import inspect
+
+    from eirm_jax import config
+
+    lines = inspect.getsource(config).splitlines()
+    return next(i + 1 for i, line in enumerate(lines) if line.strip() == 'algo: str = "eirm"')
+
+
+def test_algorithm_table_rows():
+    from eirm_jax.algorithms import ALGORITHMS, algorithm
+
+    eirm = algorithm("eirm")
+    assert (eirm.world_model, eirm.bias_term, eirm.noise_term, eirm.epistemic_term,
+            eirm.constraint, eirm.shield_default) == (True, True, True, True, "risk", True)
+    assert not algorithm("eirm_wo_nu").noise_term and not algorithm("eirm_wo_eu").epistemic_term
+    assert algorithm("sac_lag").constraint == "env_cost" and not algorithm("sac").constrained
+    assert algorithm("mbpo").real_ratio == 0.5 and not algorithm("mbpo").constrained
+    smbpo = algorithm("smbpo")
+    assert smbpo.epistemic_term and not (smbpo.bias_term or smbpo.noise_term)
+    assert smbpo.shield_allowed and not smbpo.shield_default
+    assert set(ALGORITHMS) == {"sac", "sac_lag", "mbpo", "smbpo", "eirm", "eirm_wo_nu",
+                               "eirm_wo_eu"}
+    import pytest
+    with pytest.raises(ValueError, match="--algo='ppo'"):
+        algorithm("ppo")

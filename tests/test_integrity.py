@@ -275,3 +275,30 @@ def test_declared_noise_model_moves_the_protection_level(trained):
     # the risk follows: P(|e| > AL) is about 0 under Normal and about 1 under level 2
     np.testing.assert_allclose(normal.eirm, 0.8 * np.asarray(normal.cost), atol=1e-3)
     assert np.all(np.asarray(level2.eirm) >= 0.2 * 0.8 + 0.8 * np.asarray(level2.cost) - 1e-6)
+
+
+def test_shield_choice_rule():
+    """Each branch of the shield: the policy's action when allowed, else the best-valued allowed
+    candidate, else (none allowed) the least risky one, flagged infeasible."""
+    eirm = np.array([[0.1, 0.5, 0.2, 0.3],    # default allowed (even though 2 has a higher q)
+                     [0.9, 0.3, 0.35, 0.8],   # default refused: best q among 1, 2
+                     [0.9, 0.7, 0.6, 0.8]])   # none allowed: the least risky (2)
+    q = np.array([[1.0, 9.0, 5.0, 0.0],
+                  [9.0, 1.0, 3.0, 9.0],
+                  [9.0, 9.0, 0.0, 9.0]])
+    choice, infeasible = im.shield(eirm, q, 0.4)
+    np.testing.assert_array_equal(choice, [0, 2, 2])
+    np.testing.assert_array_equal(infeasible, [False, False, True])
+    # a brute-force reference over random cases
+    rng = np.random.default_rng(0)
+    e, v = rng.random((200, 8)), rng.normal(size=(200, 8))
+    choice, infeasible = im.shield(e, v, 0.3)
+    for i in range(200):
+        ok = e[i] <= 0.3
+        ref = 0 if ok[0] else (int(np.argmax(np.where(ok, v[i], -np.inf))) if ok.any()
+                               else int(np.argmin(e[i])))
+        assert int(choice[i]) == ref and bool(infeasible[i]) == (not ok.any())
+    with pytest.raises(ValueError, match="epsilon=1.5"):
+        im.shield(e, v, 1.5)
+    with pytest.raises(ValueError, match="same shape"):
+        im.shield(e, v[:, :3], 0.3)

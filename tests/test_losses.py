@@ -23,10 +23,26 @@ def test_cost_td_target():
     y = losses.cost_td_target(jnp.array([0.3, 0.3]), jnp.array([1.0, 1.0]), jnp.array([2.0, 2.0]),
                               0.5, failure=jnp.array([1.0, 0.0]))
     np.testing.assert_allclose(y, [1.3, 0.3])
-    # so crashing never costs less than surviving at the worst per-step risk
+    # so crashing never costs less than surviving: with per-step risks in [0, 1] a surviving
+    # state's discounted risk is at most 1 / (1 - gamma), and the crash's tail is that bound
     gamma = 0.99
-    crash = float(losses.cost_td_target(0.0, 1.0, 0.0, gamma, failure=1.0))
-    assert crash == pytest.approx(gamma / (1 - gamma))
+    rng = np.random.default_rng(0)
+    risk = rng.random(1000)
+    survive_q = rng.random(1000) / (1 - gamma)  # any attainable Q_c of the next state
+    crash = losses.cost_td_target(risk, jnp.ones(1000), 0.0, gamma, failure=jnp.ones(1000))
+    survive = losses.cost_td_target(risk, jnp.zeros(1000), survive_q, gamma)
+    assert np.all(np.asarray(crash) >= np.asarray(survive) - 1e-4)
+
+
+def test_n_step_targets():
+    """n-step forms: the bootstrap (and the crash tail) start gamma ** steps later; steps = 1 is
+    the one-step target."""
+    r, q = jnp.array([2.0, 2.0]), jnp.array([10.0, 10.0])
+    y = losses.soft_td_target(r, jnp.zeros(2), q, jnp.zeros(2), 0.1, 0.9, jnp.array([1.0, 3.0]))
+    np.testing.assert_allclose(y, [2 + 0.9 * 10, 2 + 0.9 ** 3 * 10], rtol=1e-6)
+    y = losses.cost_td_target(jnp.array([0.5, 0.5]), jnp.array([0.0, 1.0]), q, 0.5,
+                              failure=jnp.array([0.0, 1.0]), steps=jnp.array([2.0, 2.0]))
+    np.testing.assert_allclose(y, [0.5 + 0.25 * 10, 0.5 + 0.25 * 1 / 0.5], rtol=1e-6)
 
 
 def test_critic_loss_masks_and_sums_twins():
