@@ -84,8 +84,8 @@ class RealBuffer:
     def create(cls, rows: int, envs: int, height: int, width: int, state_size: int,
                action_size: int) -> "RealBuffer":
         if rows < 4:
-            raise ValueError(f"buffer of {rows} rows is too small: need buffer_size >= 4 x "
-                             "num_envs")
+            raise ValueError(f"a replay buffer of {rows} rows per env is too small; allowed: "
+                             "at least 4 (the trainer asks for 8 + n_step)")
         z = lambda *s: jnp.zeros((rows, envs) + s, jnp.float32)  # noqa: E731
         return cls(frames=jnp.zeros((rows, envs, height, width, 3), jnp.uint8),
                    state=z(state_size), true_state=z(state_size),

@@ -37,7 +37,7 @@ import optax
 from flax import struct
 
 import envs
-from envs.nav_env import reached_goal, task_reward
+from envs.nav_env import reached_goal, state_indices, task_reward
 from eirm_jax import integrity as im
 from eirm_jax import losses
 from envs import noise as noise_lib
@@ -56,6 +56,7 @@ ACTION_SIZE = 2
 # midpoint of each interval) over the largest std of Table I, so that it lies in [0, 1].
 CONTEXT_SIZE = 4
 CONTEXT_SCALE = 0.5
+(GOAL_DISTANCE,) = state_indices("goal_distance")
 
 
 @struct.dataclass
@@ -72,6 +73,15 @@ class TrainState:
     episode_return: jax.Array  # (E,) return so far of each env's running episode
     rng: jax.Array
     iteration: jax.Array  # int32, iterations done
+
+
+def gradient_step(objective, params, tx: optax.GradientTransformation, opt_state):
+    """Loss -> gradients -> one optimiser step, written once (brax's gradient_update_fn).
+
+    `objective(params) -> (loss, aux)`; returns (new params, new optimiser state, (loss, aux))."""
+    (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, (loss, aux)
 
 
 class Trainer:
@@ -97,6 +107,7 @@ class Trainer:
         # several seeds are one vmapped program: their encoders run as a loop of plain
         # convolutions (eirm_jax.networks.unrolled_under_vmap), not as grouped ones
         self.nets = make_networks(c.channels, c.latent_size, c.hidden_sizes, ACTION_SIZE,
+                                  state_indices=envs.nav_env.GOAL_FEATURES,
                                   encoder_dtype=c.encoder_dtype, kernel_size=c.kernel_size,
                                   unroll_seeds=len(c.seed_list) > 1)
         self.target_entropy = -float(ACTION_SIZE)
@@ -313,15 +324,16 @@ class Trainer:
             # out["next_state"] is s~ + the predicted delta: the next noisy state (target
             # "noisy"; its true counterpart estimated with the source's offset) or the next true
             # state (target "true"), which gets the source's noise back for the agent's input
-            mean_next_dd = s[:, 0] + out["mean_delta"][:, 0]
+            dd = GOAL_DISTANCE
+            mean_next_dd = s[:, dd] + out["mean_delta"][:, dd]
             if self.model.config.target == "noisy":
-                nxt, nxt_true, dd_now = out["next_state"], out["next_state"] - offset, s[:, 0]
+                nxt, nxt_true, dd_now = out["next_state"], out["next_state"] - offset, s[:, dd]
             else:
-                nxt_true, dd_now = out["next_state"], s_true[:, 0]
+                nxt_true, dd_now = out["next_state"], s_true[:, dd]
                 nxt = nxt_true + offset
             cmd = jax.vmap(self.base_env.commands)(a)
             # the env's own success rule and reward (envs.nav_env), on the model's prediction
-            success = reached_goal(cfg, nxt_true[:, 0] * d_max, out["termination"] > 0.5)
+            success = reached_goal(cfg, nxt_true[:, dd] * d_max, out["termination"] > 0.5)
             reward, _ = task_reward(cfg, dd_now * d_max, mean_next_dd * d_max, cmd, success,
                                     out["termination"])
             terminal = jnp.maximum(success.astype(jnp.float32), out["termination"])
@@ -398,11 +410,8 @@ class Trainer:
             c_loss = losses.cost_critic_loss(qc, y_c, batch.mask) if c.constrained else 0.0
             return loss + c_loss, (z, q, loss, c_loss)
 
-        trainable = (p.encoder, p.critic, p.cost_critic)
-        (_, (z, q, q_loss, c_loss)), grads = jax.value_and_grad(
-            critic_objective, has_aux=True)(trainable)
-        updates, critic_opt = self.critic_tx.update(grads, ts.critic_opt, trainable)
-        encoder, critic, cost_critic = optax.apply_updates(trainable, updates)
+        (encoder, critic, cost_critic), critic_opt, (_, (z, q, q_loss, c_loss)) = gradient_step(
+            critic_objective, (p.encoder, p.critic, p.cost_critic), self.critic_tx, ts.critic_opt)
 
         feats = nets.features(jax.lax.stop_gradient(z), batch.state)  # the actor never trains z
 
@@ -413,14 +422,14 @@ class Trainer:
             qc_pi = nets.cost_critic.apply(cost_critic, feats, a)
             return losses.actor_loss(logp, q_pi, qc_pi, alpha, ts.beta, batch.mask), logp
 
-        (a_loss, logp), a_grads = jax.value_and_grad(actor_objective, has_aux=True)(p.actor)
-        a_updates, actor_opt = self.actor_tx.update(a_grads, ts.actor_opt, p.actor)
-        actor = optax.apply_updates(p.actor, a_updates)
+        actor, actor_opt, (a_loss, logp) = gradient_step(actor_objective, p.actor,
+                                                         self.actor_tx, ts.actor_opt)
 
-        al_loss, al_grad = jax.value_and_grad(losses.alpha_loss)(
-            p.log_alpha, logp, self.target_entropy, batch.mask)
-        al_update, alpha_opt = self.alpha_tx.update(al_grad, ts.alpha_opt, p.log_alpha)
-        log_alpha = optax.apply_updates(p.log_alpha, al_update)
+        def alpha_objective(log_alpha):
+            return losses.alpha_loss(log_alpha, logp, self.target_entropy, batch.mask), None
+
+        log_alpha, alpha_opt, (al_loss, _) = gradient_step(alpha_objective, p.log_alpha,
+                                                           self.alpha_tx, ts.alpha_opt)
 
         ema = lambda new, old: optax.incremental_update(new, old, c.tau)  # noqa: E731
         params = AgentParams(

@@ -49,7 +49,18 @@ STATE_FIELDS = (
     "angular_velocity",  # noisy yaw rate (rad/s)
 )
 STATE_SIZE = len(STATE_FIELDS)
-POSITION_INDICES = (2, 3)  # where the position sits in the state vector
+
+
+def state_indices(*fields: str) -> tuple[int, ...]:
+    """Where the named `STATE_FIELDS` sit in the state vector (the one source of the slices)."""
+    unknown = [f for f in fields if f not in STATE_FIELDS]
+    if unknown:
+        raise ValueError(f"unknown state fields {unknown}; allowed: {', '.join(STATE_FIELDS)}")
+    return tuple(STATE_FIELDS.index(f) for f in fields)
+
+
+GOAL_FEATURES = state_indices("goal_distance", "goal_heading")  # the policy's (dd, dphi)
+POSITION_INDICES = state_indices("position_x", "position_y")  # the monitored components
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,7 +31,8 @@ import numpy as np
 from flax import struct
 
 NOISE_COMPONENTS = ("position_x", "position_y", "linear_velocity", "angular_velocity")
-POSITION = slice(0, 2)
+# the position's components in NOISE_COMPONENTS order (the same names as the state's fields)
+POSITION = slice(NOISE_COMPONENTS.index("position_x"), NOISE_COMPONENTS.index("position_y") + 1)
 
 
 @dataclasses.dataclass(frozen=True)
