@@ -368,6 +368,7 @@ class NavEnv:
         clearance = self.rangefinder.clearance(ranges)
         collision = clearance <= 0.0
         if cfg.physics_contacts:
+            # MJX 3.17's Data has no public contact field: the JAX backend keeps it in _impl
             collision |= jnp.any(data._impl.contact.dist < 0)
         cost = (clearance - cfg.safety_margin <= 0.0).astype(jnp.float32)
 
