@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from eirm_jax.errors import invalid
+
 
 @dataclasses.dataclass(frozen=True)
 class Algorithm:
@@ -78,5 +80,5 @@ NAMES = tuple(ALGORITHMS)
 
 def algorithm(name: str) -> Algorithm:
     if name not in ALGORITHMS:
-        raise ValueError(f"--algo={name!r} is invalid; allowed: {', '.join(NAMES)}")
+        raise invalid("--algo", name, ", ".join(NAMES))
     return ALGORITHMS[name]

@@ -4,18 +4,19 @@ Defaults are the paper's (Tables II-III) at the paper's scale on a GPU. Fields l
 resolved by `resolve(config)` from the scene and the backend: without a GPU the run shrinks to
 a CPU preset (small images, few environments, few steps) that does something useful in minutes,
 and says so. `validate` refuses bad values with one line naming the field, before anything
-compiles.
+compiles; `resolve` and the `Trainer` call it, so a config is checked once it is used (a
+TrainConfig itself is plain data: the CLI builds one from the flags, then validates it).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 from typing import Optional
 
 from envs import noise as noise_lib
 from eirm_jax.algorithms import ALGORITHMS, Algorithm
+from eirm_jax.errors import invalid
 from eirm_jax.algorithms import NAMES as ALGORITHM_NAMES
 from eirm_jax.integrity import RISK_FORMS
 
@@ -195,10 +196,6 @@ class TrainConfig:
     train_on_held_out: bool = False
     """Allow training in a scene registered as held out (the maze: zero-shot tests only)."""
 
-    def __post_init__(self):
-        if not _DEFERRED[0]:
-            validate(self)
-
     @property
     def eval_levels(self) -> tuple[str, ...]:
         return tuple(v for v in self.eval_noise.split(",") if v)
@@ -247,23 +244,10 @@ class TrainConfig:
         return cls(**raw)
 
 
-_DEFERRED = [False]
-
-
-@contextlib.contextmanager
-def deferred_validation():
-    """Builds configs without validating them (the CLI validates once, printing one line)."""
-    _DEFERRED[0] = True
-    try:
-        yield
-    finally:
-        _DEFERRED[0] = False
-
-
 def refuse(field: str, value, allowed: str):
     """Raises the one-line ValueError of every refused flag: `--field=value is invalid;
-    allowed: ...` (the package's single error form)."""
-    raise ValueError(f"--{field.replace('_', '-')}={value!r} is invalid; allowed: {allowed}")
+    allowed: ...` (the package's single error form, eirm_jax.errors)."""
+    raise invalid(f"--{field.replace('_', '-')}", value, allowed)
 
 
 def validate(c: TrainConfig) -> None:
@@ -359,9 +343,11 @@ def validate(c: TrainConfig) -> None:
 
 
 def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:
-    """Fills the `None` fields from the scene and the backend; returns notes to print."""
+    """Validates `c`, then fills the `None` fields from the scene and the backend; returns
+    the resolved config and notes to print."""
     import envs
 
+    validate(c)
     notes = []
     preset = GPU_PRESET if backend != "cpu" else CPU_PRESET
     fills = {k: v for k, v in preset.items() if getattr(c, k) is None}

@@ -160,7 +160,7 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
     from envs import noise as noise_lib
     from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
                                      write_text_atomic)
-    from eirm_jax.config import TrainConfig, refuse
+    from eirm_jax.config import TrainConfig, refuse, validate
     from eirm_jax.trainer import Trainer, build
 
     if not isinstance(ec.episodes, int) or ec.episodes <= 0:
@@ -173,6 +173,7 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
                               "output directory")
     try:
         config = TrainConfig.from_dict(load_config_json(cfg_path))
+        validate(config)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{cfg_path} is not a training config: {e}") from None
     scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else [config.scene]

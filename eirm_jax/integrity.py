@@ -30,6 +30,8 @@ import numpy as np
 from flax import struct
 from jax.scipy.special import erfc, ndtri
 
+from eirm_jax.errors import invalid
+
 RISK_FORMS = ("probability", "ratio", "paper")
 K_CONF_95 = 1.959963984540054  # Phi^-1(0.975)
 
@@ -48,7 +50,7 @@ def _check(name: str, value, ok, allowed: str) -> None:
     v = _concrete(value)
     if v is not None and not np.all(ok(v)):
         shown = v.item() if v.size == 1 else v
-        raise ValueError(f"{name}={shown!r} is out of range; allowed: {allowed}")
+        raise invalid(name, shown, allowed)
 
 
 def _check_risk_args(risk_form: str, alert_limit, lam, k_conf) -> None:

@@ -282,10 +282,9 @@ def main(argv=None) -> int:
     import tyro
 
     from eirm_jax.checkpoint import CheckpointError
-    from eirm_jax.config import TrainConfig, deferred_validation, validate
+    from eirm_jax.config import TrainConfig, validate
 
-    with deferred_validation():
-        config = tyro.cli(TrainConfig, args=argv, description=__doc__.split("\n")[0])
+    config = tyro.cli(TrainConfig, args=argv, description=__doc__.split("\n")[0])
     try:
         validate(config)
     except ValueError as e:

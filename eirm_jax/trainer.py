@@ -41,7 +41,7 @@ from envs.nav_env import reached_goal, state_indices, task_reward
 from eirm_jax import integrity as im
 from eirm_jax import losses
 from envs import noise as noise_lib
-from eirm_jax.config import TrainConfig
+from eirm_jax.config import TrainConfig, validate
 from eirm_jax.networks import AgentParams, make_networks, random_shift
 from eirm_jax.replay import PER_ENV_FIELDS, RealBuffer, Transitions, VirtualBuffer, concat
 from eirm_jax.world_model import (
@@ -97,6 +97,7 @@ class Trainer:
         if unresolved:
             raise ValueError(f"Trainer needs a resolved config (eirm_jax.config.resolve); "
                              f"unset: {unresolved}")
+        validate(config)
         self.config = c = config
         self.traces = collections.Counter()  # how often each jitted entry point was traced
         self.env = envs.AutoReset(envs.make(

@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from eirm_jax.errors import invalid
+
 TARGETS = ("noisy", "true")
 
 
@@ -70,8 +72,7 @@ class WorldModelConfig:
     def __post_init__(self):
         def need(ok, field, allowed):
             if not ok:
-                raise ValueError(f"{field}={getattr(self, field)!r} is out of range; "
-                                 f"allowed: {allowed}")
+                raise invalid(field, getattr(self, field), allowed)
 
         need(isinstance(self.ensemble_size, int) and self.ensemble_size >= 2, "ensemble_size",
              "an integer >= 2 (the epistemic term needs two members)")

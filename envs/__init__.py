@@ -18,6 +18,7 @@ import io
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401
 
+from envs.errors import invalid
 from envs.nav_env import STATE_FIELDS, STATE_SIZE, EnvConfig, NavEnv, State
 from envs.scene import MoverSpec, SceneSpec
 from envs.scenes import BUILTIN_SCENES
@@ -40,7 +41,7 @@ def registered() -> tuple[str, ...]:
 
 def scene_spec(name: str) -> SceneSpec:
     if name not in _REGISTRY:
-        raise ValueError(f"unknown scene {name!r}; registered scenes: {', '.join(_REGISTRY)}")
+        raise invalid("scene", name, "a registered scene: " + ", ".join(_REGISTRY))
     return _REGISTRY[name]
 
 
@@ -53,7 +54,8 @@ def make_config(**overrides) -> EnvConfig:
     allowed = {f.name for f in dataclasses.fields(EnvConfig)}
     unknown = sorted(set(overrides) - allowed)
     if unknown:
-        raise ValueError(f"unknown env override(s) {unknown}; allowed: {', '.join(sorted(allowed))}")
+        raise invalid("override", unknown[0] if len(unknown) == 1 else unknown,
+                      "EnvConfig fields: " + ", ".join(sorted(allowed)))
     return dataclasses.replace(EnvConfig(), **overrides)
 
 

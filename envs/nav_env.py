@@ -34,6 +34,7 @@ from mujoco import mjx
 
 from envs import noise as noise_lib
 from envs.camera import FisheyeCamera
+from envs.errors import invalid
 from envs.movers import MoverState, Movers
 from envs.rangefinder import Rangefinder
 from envs.scene import SceneGeometry, SceneSpec, load_model
@@ -125,8 +126,7 @@ class EnvConfig:
     def __post_init__(self):
         def need(ok, field, allowed):
             if not ok:
-                raise ValueError(f"{field}={getattr(self, field)!r} is out of range; "
-                                 f"allowed: {allowed}")
+                raise invalid(field, getattr(self, field), allowed)
 
         for f in ("image_height", "image_width", "max_steps", "num_range_rays"):
             v = getattr(self, f)

@@ -18,6 +18,7 @@ from typing import Optional
 import mujoco
 import numpy as np
 
+from envs.errors import invalid
 from envs.raycast import GEOM_BOX, GEOM_CAPSULE, GEOM_PLANE, GEOM_SPHERE, SUPPORTED
 
 Rect = tuple[float, float, float, float]  # xmin, xmax, ymin, ymax
@@ -58,12 +59,12 @@ class MoverSpec:
 
     def __post_init__(self):
         if self.axis not in ("x", "y", "free"):
-            raise ValueError(f"MoverSpec.axis={self.axis!r}; allowed: 'x', 'y', 'free'")
+            raise invalid("MoverSpec.axis", self.axis, "'x', 'y', 'free'")
         x0, x1, y0, y1 = self.lane
         if x0 > x1 or y0 > y1:
-            raise ValueError(f"MoverSpec.lane={self.lane} must be (xmin, xmax, ymin, ymax)")
+            raise invalid("MoverSpec.lane", self.lane, "(xmin, xmax, ymin, ymax)")
         if not 0 <= self.speed_range[0] <= self.speed_range[1]:
-            raise ValueError(f"MoverSpec.speed_range={self.speed_range} must be 0 <= lo <= hi")
+            raise invalid("MoverSpec.speed_range", self.speed_range, "0 <= lo <= hi")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,10 +76,10 @@ class SceneSpec:
     xml: str
     """MJCF file name, looked up in `xml_dir()`, or an absolute path."""
     description: str
-    alert_limit: float
-    """AL in metres (Table III: 0.5 static, 0.3 dynamic)."""
-    dynamic: bool = False
-    """Whether the scene has moving obstacles."""
+    alert_limit: Optional[float] = None
+    """AL in metres; default from `dynamic` (Table III: 0.5 static, 0.3 dynamic)."""
+    dynamic: Optional[bool] = None
+    """Whether the scene has moving obstacles; default: whether it has `movers`."""
     training: bool = True
     """False for scenes kept unseen for generalisation tests (maze)."""
     start_region: Optional[Rect] = None
@@ -91,11 +92,15 @@ class SceneSpec:
     """One entry per `mover_<i>` body of the MJCF, in order."""
 
     def __post_init__(self):
+        if self.dynamic is None:
+            object.__setattr__(self, "dynamic", bool(self.movers))
+        if self.alert_limit is None:
+            object.__setattr__(self, "alert_limit", 0.3 if self.dynamic else 0.5)
         if self.alert_limit <= 0:
-            raise ValueError(f"SceneSpec.alert_limit={self.alert_limit} must be > 0")
+            raise invalid("SceneSpec.alert_limit", self.alert_limit, "> 0")
         if self.min_start_goal_distance < 0:
-            raise ValueError(
-                f"SceneSpec.min_start_goal_distance={self.min_start_goal_distance} must be >= 0")
+            raise invalid("SceneSpec.min_start_goal_distance", self.min_start_goal_distance,
+                          ">= 0")
 
     def xml_path(self) -> pathlib.Path:
         path = pathlib.Path(self.xml)

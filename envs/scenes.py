@@ -67,16 +67,12 @@ OFFICE = SceneSpec(
     name="office",
     xml="office.xml",
     description="static office (Fig. 3a): 12 desks, 12 chairs, cabinets, plants, a partition",
-    alert_limit=0.5,
-    dynamic=False,
 )
 
 CANTEEN = SceneSpec(
     name="canteen",
     xml="canteen.xml",
     description="dynamic canteen (Fig. 3b): 8 tables with benches, a counter, 6 pedestrians",
-    alert_limit=0.3,
-    dynamic=True,
     movers=tuple(MoverSpec(lane=lane, axis=axis) for lane, axis in CANTEEN_LANES),
 )
 
@@ -84,8 +80,6 @@ MAZE = SceneSpec(
     name="maze",
     xml="maze.xml",
     description="unseen maze (Fig. 3c): corridors 0.6-1.2 m, six turns, 3 moving obstacles",
-    alert_limit=0.3,
-    dynamic=True,
     training=False,
     start_region=maze_cell(0, 0),
     goal_region=maze_cell(*MAZE_ROUTE[-1]),

@@ -196,9 +196,9 @@ def test_pedestrians_walk_at_drawn_speeds(small_overrides):
 
 
 def test_bad_names_and_overrides():
-    with pytest.raises(ValueError, match="unknown scene 'nope'.*office"):
+    with pytest.raises(ValueError, match="scene='nope' is invalid.*office"):
         envs.make("nope")
-    with pytest.raises(ValueError, match="unknown env override.*colour"):
+    with pytest.raises(ValueError, match="override='colour' is invalid"):
         envs.make("office", colour="red")
     with pytest.raises(ValueError, match="image_height=0"):
         envs.make("office", image_height=0)
@@ -238,3 +238,22 @@ def test_noise_regime_is_episode_state(small_overrides):
         assert np.all(got[first] == high)
     assert np.all(np.asarray(state.info["noise_model"].regime) == high)  # every env restarted
     assert c.traces == {"reset": 1, "step": 1}
+
+
+def test_scene_spec_defaults_follow_table_iii():
+    """A scene is dynamic when it has movers, and its default alert limit is Table III's
+    (0.5 m static, 0.3 m dynamic); every registered scene agrees."""
+    from envs.scene import MoverSpec, SceneSpec
+
+    for name in envs.registered():
+        spec = envs.scene_spec(name)
+        assert spec.dynamic == bool(spec.movers)
+        assert spec.alert_limit == (0.3 if spec.dynamic else 0.5)
+    still = SceneSpec(name="x", xml="x.xml", description="")
+    moving = SceneSpec(name="y", xml="y.xml", description="",
+                       movers=(MoverSpec(lane=(0, 1, 0, 0), axis="x"),))
+    assert (still.dynamic, still.alert_limit) == (False, 0.5)
+    assert (moving.dynamic, moving.alert_limit) == (True, 0.3)
+    assert SceneSpec(name="z", xml="z.xml", description="", alert_limit=0.2).alert_limit == 0.2
+    with pytest.raises(ValueError, match="SceneSpec.alert_limit=-1 is invalid"):
+        SceneSpec(name="w", xml="w.xml", description="", alert_limit=-1)
