@@ -317,41 +317,50 @@ class Trainer:
         noise_model = self.regimes.model(t.regime)  # the source episodes' declared noise
         d_max = self.base_env.d_max
 
-        def step(carry, k):
-            s, s_true, alive = carry
-            k_pi, k_m = jax.random.split(k)
-            a = self.nets.policy(ts.params.actor, self.nets.features(z, s)).sample(seed=k_pi)
-            out = self.model.sample_next(mparams, k_m, s, z, a, self.model_context(noise_model))
-            # out["next_state"] is s~ + the predicted delta: the next noisy state (target
-            # "noisy"; its true counterpart estimated with the source's offset) or the next true
-            # state (target "true"), which gets the source's noise back for the agent's input
-            dd = GOAL_DISTANCE
-            mean_next_dd = s[:, dd] + out["mean_delta"][:, dd]
-            if self.model.config.target == "noisy":
-                nxt, nxt_true, dd_now = out["next_state"], out["next_state"] - offset, s[:, dd]
-            else:
-                nxt_true, dd_now = out["next_state"], s_true[:, dd]
-                nxt = nxt_true + offset
-            cmd = jax.vmap(self.base_env.commands)(a)
-            # the env's own success rule and reward (envs.nav_env), on the model's prediction
-            success = reached_goal(cfg, nxt_true[:, dd] * d_max, out["termination"] > 0.5)
-            reward, _ = task_reward(cfg, dd_now * d_max, mean_next_dd * d_max, cmd, success,
-                                    out["termination"])
-            terminal = jnp.maximum(success.astype(jnp.float32), out["termination"])
-            keep = alive * jnp.where(source_ended > 0, terminal, 1.0)
-            if c.method.constraint == "risk":  # with the predicted cost as its c_t
-                pl = self.report(mparams, s, z, a, noise_model).protection_level
-                risk = self.eirm_from_pl(pl, out["cost_probability"])
-            else:
-                risk = out["cost_probability"]
-            record = dict(state=s, true_state=s_true, action=a, reward=reward,
-                          cost=out["cost_probability"], risk=risk, collision=out["termination"],
-                          next_state=nxt, next_true_state=nxt_true, terminal=terminal,
-                          alive=keep)
-            return (nxt, nxt_true, alive * (1.0 - terminal)), record
+        context = self.model_context(noise_model)
+        dd = GOAL_DISTANCE
 
-        _, traj = jax.lax.scan(step, (t.state, t.true_state, t.mask),
-                               jax.random.split(k_roll, c.rollout_horizon))
+        def policy(k, s, latent):
+            return self.nets.policy(ts.params.actor, self.nets.features(latent, s)).sample(seed=k)
+
+        # out["next_state"] is s~ + the predicted delta: the next noisy state (target "noisy";
+        # its true counterpart estimated with the source's offset) or the next true state
+        # (target "true"), which gets the source's noise back for the agent's (model's) input
+        noisy_target = self.model.config.target == "noisy"
+        next_input = None if noisy_target else (lambda out, s: out["next_state"] + offset)
+        traj = self.model.rollout(mparams, k_roll, t.state, z, policy, c.rollout_horizon,
+                                  context=context, next_input=next_input)  # (h, R, ...)
+        s, a = traj["state"], traj["action"]
+        if noisy_target:
+            nxt = traj["next_state"]
+            nxt_true = nxt - offset
+        else:
+            nxt_true = traj["next_state"]
+            nxt = nxt_true + offset
+        s_true = jnp.concatenate([t.true_state[None], nxt_true[:-1]], 0)
+        dd_now = s[..., dd] if noisy_target else s_true[..., dd]
+        mean_next_dd = s[..., dd] + traj["mean_delta"][..., dd]
+        termination, cost_p = traj["termination"], traj["cost_probability"]
+        cmd = jax.vmap(jax.vmap(self.base_env.commands))(a)
+        # the env's own success rule and reward (envs.nav_env), on the model's prediction
+        success = reached_goal(cfg, nxt_true[..., dd] * d_max, termination > 0.5)
+        reward, _ = task_reward(cfg, dd_now * d_max, mean_next_dd * d_max, cmd, success,
+                                termination)
+        terminal = jnp.maximum(success.astype(jnp.float32), termination)
+        # a step is live until a predicted termination; a source that ended its episode keeps
+        # only the steps the model ends too ((1) above)
+        alive = t.mask * jnp.cumprod(jnp.concatenate(
+            [jnp.ones_like(terminal[:1]), 1.0 - terminal[:-1]], 0), axis=0)
+        keep = alive * jnp.where(source_ended > 0, terminal, 1.0)
+        if c.method.constraint == "risk":  # with the predicted cost as its c_t
+            pl = jax.vmap(lambda si, ai: self.report(mparams, si, z, ai, noise_model)
+                          .protection_level)(s, a)
+            risk = self.eirm_from_pl(pl, cost_p)
+        else:
+            risk = cost_p
+        traj = dict(state=s, true_state=s_true, action=a, reward=reward, cost=cost_p, risk=risk,
+                    collision=termination, next_state=nxt, next_true_state=nxt_true,
+                    terminal=terminal, alive=keep)
         h = c.rollout_horizon
         per = c.rollout_batch // g
 

@@ -343,21 +343,24 @@ class EnsembleWorldModel:
 
     def rollout(self, params: WorldModelParams, rng: jax.Array, state, latent,
                 policy: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], horizon: int,
-                context=None):
+                context=None, next_input: Optional[Callable] = None):
         """k-step synthetic rollouts from (B, S) start states under `policy(rng, state, latent)`.
 
         The visual latent (and the context) is held at its start value over the short horizon
         (the model predicts
         the low-dimensional state only). Returns a dict of (horizon, B, ...) arrays: `state`,
         `action`, `next_state`, `mean_delta`, `cost_probability`, `cost`, `termination`,
-        `member`.
+        `member`. `next_input(out, state)` gives the next step's input state from a step's
+        output (default `out["next_state"]`; the trainer's true-state target adds the source's
+        noise back, since the model reads noisy states).
         """
 
         def body(s, k):
             k_pi, k_m = jax.random.split(k)
             a = policy(k_pi, s, latent)
             out = self.sample_next(params, k_m, s, latent, a, context)
-            return out["next_state"], dict(out, state=s, action=a)
+            nxt = out["next_state"] if next_input is None else next_input(out, s)
+            return nxt, dict(out, state=s, action=a)
 
         _, traj = jax.lax.scan(body, state, jax.random.split(rng, horizon))
         return traj
