@@ -206,12 +206,21 @@ def test_monitor_single_and_batch_and_no_retrace(trained):
     assert float(no_nu.noise_variance) == 0 and float(no_eu.epistemic_variance) == 0
     assert float(no_nu.protection_level) < float(one.protection_level)
     assert float(no_eu.protection_level) < float(one.protection_level)
-    # one compilation per shape: repeated calls with new values do not retrace
-    before = im._monitor._cache_size()
-    for i in range(5):
-        im.monitor(model, ts.params, s + i, z, a - 0.1 * i, bias_var=bias * (i + 1),
-                   alert_limit=0.5 + i)
-    assert im._monitor._cache_size() == before
+    # one compilation per shape: repeated calls with new values do not retrace (the model's
+    # predict runs once per trace)
+    traces = []
+    predict = type(model).predict
+    try:
+        type(model).predict = lambda self, *a, **k: (traces.append(1), predict(self, *a, **k))[1]
+        for i in range(5):
+            im.monitor(model, ts.params, s + i, z, a - 0.1 * i, bias_var=bias * (i + 1),
+                       alert_limit=0.5 + i)
+        assert traces == []  # the shapes of the first call above: no new trace
+        im.monitor(model, ts.params, np.zeros((3, S), np.float32), z, np.zeros((3, A),
+                   np.float32), bias_var=bias, alert_limit=0.5)
+        assert traces == [1]  # a new batch shape traces once (the counter counts)
+    finally:
+        type(model).predict = predict
     with pytest.raises(ValueError, match="state must have last dimension 2"):
         im.monitor(model, ts.params, np.zeros(3), z, a, bias_var=bias, alert_limit=0.5)
     with pytest.raises(ValueError, match="alert_limit=0"):

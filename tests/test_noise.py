@@ -79,13 +79,17 @@ def test_regime_table_draws_each_regime_from_one_compiled_sampler():
     statistics match the preset the index names; the declared model is that preset's."""
     table = noise.RegimeTable(random_sign=True)
     n = 20000
-    sample = jax.jit(jax.vmap(table.sample, in_axes=(0, None)))
-    traces = []
+    traces = []  # one entry per trace of the sampler (a compilation)
+
+    def counted(k, r):
+        traces.append(1)
+        return table.sample(k, r)
+
+    sample = jax.jit(jax.vmap(counted, in_axes=(0, None)))
     keys = jax.random.split(jax.random.PRNGKey(3), n)
     for name in ("normal", "high", "level2"):
         r = noise.regime_index(name)
         episode, model = sample(keys, jnp.int32(r))
-        traces.append(sample._cache_size())
         p = noise.preset(name)
         bias, std = np.asarray(episode.bias), np.asarray(episode.std)
         np.testing.assert_allclose(np.abs(bias).mean(0), (p.bias_min + p.bias_max) / 2, atol=0.02)
@@ -99,6 +103,6 @@ def test_regime_table_draws_each_regime_from_one_compiled_sampler():
         # eq. 21 on the declared interval is the variance of the bias actually applied
         np.testing.assert_allclose(((hi - lo) ** 2 / 12)[:2], bias[:, :2].var(0), rtol=0.05,
                                    atol=1e-4)
-    assert traces == [1, 1, 1]
+    assert len(traces) == 1
     with pytest.raises(ValueError, match="loud"):
         noise.regime_index("loud")
