@@ -8,7 +8,9 @@ period (0.1 s), then senses: the rangefinder (clearance, collision, cost), the f
 
 Observation: a dict with
   "image": uint8 (3, H, W, 3), the last three frames, oldest first (eq. 3);
-  "state": float32 (8,), the noisy low-dimensional state, laid out as `STATE_FIELDS`.
+  "state": float32 (8,), the noisy low-dimensional state, laid out as `STATE_FIELDS`;
+  "ranges": float32 (num_range_rays,), the rangefinder ring's distances (body-frame angles
+  2 pi i / n from the heading, capped at `range_max`), for controllers that plan on them.
 `info["true_state"]` is the same vector without noise (a simulator privilege, used as the world
 model's target per eq. 17, never as a policy input).
 
@@ -381,7 +383,7 @@ class NavEnv:
         info["true_state"] = self.state_vector(position, yaw, v, w, goal)
         state_vec = self.state_vector(noisy[:2], yaw, noisy[2], noisy[3], goal)
 
-        obs = {"state": state_vec}
+        obs = {"state": state_vec, "ranges": ranges}  # ranges: the rangefinder ring (m)
         if self.camera is not None:
             cam_pos = mount_position(x, y, yaw, self.camera_offset)
             frame = self.camera.render(data.geom_xpos, data.geom_xmat, cam_pos, yaw)

@@ -74,7 +74,13 @@ def test_conformance(scene, small_overrides):
     assert state.obs["image"].dtype == jnp.uint8
     assert state.obs["state"].shape == (BATCH, STATE_SIZE)
     assert state.obs["state"].dtype == jnp.float32
-    assert c.env.observation_size == {"image": (3, h, w, 3), "state": (STATE_SIZE,)}
+    rays = c.env.config.num_range_rays
+    assert c.env.observation_size == {"image": (3, h, w, 3), "state": (STATE_SIZE,),
+                                      "ranges": (rays,)}
+    ranges = np.asarray(state.obs["ranges"])  # the rangefinder: clearance comes from it
+    assert np.all((ranges > 0) & (ranges <= c.env.config.range_max))
+    np.testing.assert_allclose(np.min(ranges - c.env.rangefinder.extent, axis=1),
+                               np.asarray(state.metrics["clearance"]), rtol=1e-5, atol=1e-6)
     # a fresh stack repeats its first frame
     img = np.asarray(state.obs["image"])
     assert np.array_equal(img[:, 0], img[:, 1]) and np.array_equal(img[:, 1], img[:, 2])
