@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from eirm_jax.errors import invalid
+from envs.nav_env import state_indices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,8 +101,6 @@ class MPCCBF:
         self.ray_angles = jnp.asarray(rf.angles)
         self.max_range = rf.max_range
         self.mount = jnp.asarray(env.rangefinder_offset[:2])
-        from envs.nav_env import state_indices
-
         self.dd, self.dphi = state_indices("goal_distance", "goal_heading")
 
     def init(self) -> PlanState:

@@ -204,17 +204,12 @@ class Trainer:
         """PL and EIRM of (state, action) under the algorithm's monitor (model-based only), with
         the episode's declared noise model (eq. 21's interval, the model's context)."""
         c = self.config
-        bias_var = self.bias_variance(noise_model)
-        context = self.model_context(noise_model)
-        lead = jnp.shape(state)[:-1]
-        if jnp.ndim(bias_var) and jnp.ndim(bias_var) < len(lead):  # (E,) against (E, K)
-            bias_var = bias_var.reshape(bias_var.shape + (1,) * (len(lead) - bias_var.ndim))
-        if context is not None and context.ndim < len(lead) + 1:
-            context = jnp.expand_dims(context, tuple(range(context.ndim - 1, len(lead))))
-        return im.monitor(self.model, model_params, state, z, action, bias_var=bias_var,
+        return im.monitor(self.model, model_params, state, z, action,
+                          bias_var=self.bias_variance(noise_model),
                           alert_limit=c.alert_limit, lam=c.lam, risk_form=c.risk_form,
                           k_conf=self.k_conf, use_noise=self.use_noise,
-                          use_epistemic=self.use_epistemic, context=context)
+                          use_epistemic=self.use_epistemic,
+                          context=self.model_context(noise_model))
 
     def eirm_from_pl(self, pl, cost):
         """EIRM (eq. 25, the configured form) of given PL and cost c_t."""
@@ -252,8 +247,9 @@ class Trainer:
             k = c.shield_candidates
             samples = dist.sample(seed=k_cand, sample_shape=(k - 1,))  # (K-1, E, A)
             cands = jnp.concatenate([default[None], samples], 0).swapaxes(0, 1)  # (E, K, A)
-            rep = self.report(model_params, obs["state"][:, None], z[:, None], cands,
-                              noise_model)  # (E, K)
+            per_env = lambda x: x[:, None]  # noqa: E731  (E, ...) -> (E, 1, ...), against (E, K)
+            rep = self.report(model_params, per_env(obs["state"]), per_env(z), cands,
+                              jax.tree.map(per_env, noise_model))  # (E, K)
             q = jnp.min(self.nets.critic.apply(
                 params.critic, jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]),
                 cands), axis=0)
@@ -406,8 +402,7 @@ class Trainer:
         y = losses.soft_td_target(batch.reward, batch.terminal, q_next, logp_next, alpha, c.gamma,
                                   batch.steps)
         qc_next = nets.cost_critic.apply(p.target_cost_critic, f_next, a_next)
-        risk = batch.risk
-        y_c = losses.cost_td_target(risk, batch.terminal, qc_next, c.cost_gamma,
+        y_c = losses.cost_td_target(batch.risk, batch.terminal, qc_next, c.cost_gamma,
                                     failure=batch.collision * batch.terminal, steps=batch.steps)
 
         def critic_objective(trainable):
@@ -450,7 +445,7 @@ class Trainer:
                    "loss/alpha": al_loss, "alpha": alpha, "q_mean": losses.masked_mean(
                        jnp.mean(q, 0), batch.mask),
                    "entropy": -losses.masked_mean(logp, batch.mask),
-                   "risk_batch_mean": losses.masked_mean(risk, batch.mask)}
+                   "risk_batch_mean": losses.masked_mean(batch.risk, batch.mask)}
         return ts.replace(params=params, critic_opt=critic_opt, actor_opt=actor_opt,
                           alpha_opt=alpha_opt), metrics
 

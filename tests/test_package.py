@@ -33,13 +33,18 @@ def test_installed_scenes_load():
     assert str(REPO) not in out.stdout
 
 
-def test_integrity_does_not_import_mujoco():
-    code = ("import sys; import eirm_jax.integrity; "
-            "bad = [m for m in ('mujoco', 'envs') if m in sys.modules]; print(bad)")
+def _loaded_after(imports: str, prefixes: tuple[str, ...]) -> list[str]:
+    """Modules under `prefixes` that a fresh interpreter holds after running `imports`."""
+    code = (f"import sys; {imports}; "
+            f"print(sorted({{m.split('.')[0] for m in sys.modules if m.startswith({prefixes!r})}}))")
     out = subprocess.run([sys.executable, "-c", code], cwd=str(REPO), capture_output=True,
                          text=True)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
+    return eval(out.stdout.strip().splitlines()[-1])  # the last line: mjx may print before it
+
+
+def test_integrity_does_not_import_mujoco():
+    assert _loaded_after("import eirm_jax.integrity", ("mujoco", "envs")) == []
 
 
 def test_generated_xml_is_committed():
@@ -63,12 +68,8 @@ def test_readme_monitor_example_runs():
 
 def test_envs_never_import_the_learner():
     """The world (envs) sits below the learner (eirm_jax): importing it loads no eirm_jax."""
-    code = ("import sys, envs, envs.noise; "
-            "print([m for m in sys.modules if m.startswith('eirm_jax')])")
-    out = subprocess.run([sys.executable, "-c", code], cwd=str(REPO), capture_output=True,
-                         text=True)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().splitlines()[-1] == "[]"
+    assert _loaded_after("import envs, envs.noise", ("eirm_jax",)) == []
+    assert _loaded_after("import envs", ("envs",)) == ["envs"]  # the probe sees what loads
 
 
 def _imports(path: pathlib.Path, package_names) -> set:
