@@ -10,7 +10,8 @@ the GPU (XLA_PYTHON_CLIENT_MEM_FRACTION = 0.9 / jobs each, no preallocation beyo
 training, each run's checkpoint is tested zero-shot in the maze (`python -m eirm_jax.evaluate
 --scenes maze`). Every run directory, less its checkpoints, goes into OUT.tar.gz, which is
 rewritten after each stage, so a call cut short still brings back what finished. A job still
-running at --deadline-s is stopped (SIGINT, then SIGKILL).
+running at --deadline-s is stopped (SIGINT, then SIGKILL). The pack is also rewritten every minute
+while jobs run, so a call cut off mid-training still brings back the logs.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def pack(out: pathlib.Path) -> None:
 
 
 def launch(cmds: dict[str, list[str]], out: pathlib.Path, env: dict, deadline: float,
-           suffix: str) -> dict[str, int]:
+           suffix: str, pack_every_s: float = 60.0) -> dict[str, int]:
     procs = {}
     for name, cmd in cmds.items():
         log = open(out / f"{name}{suffix}.log", "w")
@@ -47,7 +48,11 @@ def launch(cmds: dict[str, list[str]], out: pathlib.Path, env: dict, deadline: f
         log.flush()
         procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
     codes = {}
+    last_pack = time.time()
     while procs:
+        if time.time() - last_pack > pack_every_s:  # a call cut short still brings back logs
+            pack(out)
+            last_pack = time.time()
         for name, p in list(procs.items()):
             if p.poll() is not None:
                 codes[name] = p.returncode
@@ -75,6 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--job", action="append", required=True, help="NAME::train flags")
     ap.add_argument("--common", default="", help="flags added to every job")
     ap.add_argument("--deadline-s", type=float, default=560.0)
+    ap.add_argument("--maze-deadline-s", type=float, default=None,
+                    help="when the maze tests are stopped (default: --deadline-s + 30)")
     ap.add_argument("--maze-episodes", type=int, default=20)
     args = ap.parse_args(argv)
     out = pathlib.Path(args.out)
@@ -92,7 +99,7 @@ def main(argv=None) -> int:
                         "--scenes", "maze", "--episodes", str(args.maze_episodes),
                         "--out", str(out / name / "maze.jsonl")]
                  for name, code in codes.items() if code == 0}
-        launch(tests, out, env, args.deadline_s + 30, "_maze")
+        launch(tests, out, env, args.maze_deadline_s or args.deadline_s + 30, "_maze")
         pack(out)
     print(f"\n{'run':>10} {'scene':>8} {'noise':>7} {'seed':>4}  SR    CR    AV    MV")
     for name in jobs:
