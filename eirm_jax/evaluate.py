@@ -15,7 +15,13 @@ As a command, it tests a trained run's checkpoint over scenes and noise levels (
 SPEC section 8: 100 episodes at each test level):
 
     python -m eirm_jax.evaluate --run runs/office-eirm-s0 --noise level0,level1,level2 \
-        [--scenes office,maze] [--episodes 100] [--checkpoint N] [--out FILE]
+        [--scenes office,maze] [--episodes 100] [--checkpoint N] [--out FILE] [--video FILE.gif]
+
+and a non-learning controller (the paper's MPC-CBF, `eirm_jax.mpc_cbf`) with the same protocol
+and rows:
+
+    python -m eirm_jax.evaluate --controller mpc_cbf --scenes office --noise level0,level1,level2 \
+        --episodes 100 [--seeds 0,1,2] [--video FILE.gif]
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import dataclasses
 import json
 import pathlib
 import sys
+import time
 from typing import Optional
 
 import jax
@@ -33,29 +40,25 @@ import numpy as np
 import envs
 
 
-def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
-                   random_policy: bool = False):
-    """`random_policy=True` plays uniformly random actions instead (the baseline of tests); it
-    needs no camera, so its env does not render."""
-    c = trainer.config
-    env = envs.make(scene or c.scene, image_height=c.image_height, image_width=c.image_width,
-                    noise=c.noise, render=not random_policy)
+def make_episodes(env, episodes: int, act, init_carry=None, record: bool = False):
+    """The jitted test loop for any controller: `run(params, rng, regime) -> (totals, traces)`.
+
+    `act(params, carry, obs, noise_model, key) -> (action (E, 2), carry, info)` decides for the
+    `episodes` envs at once (`info` may hold the monitor's "report"); `init_carry(episodes)` is
+    the controller's per-episode memory at reset (None: none). `traces` holds the true and the
+    received (noisy) positions and the live mask per step; with `record`, also the newest camera
+    frame, the protection level and the alert of each step (for videos)."""
     steps = env.config.max_steps
 
-    def evaluate(params, model_params, rng, regime):
+    def run(params, rng, regime):
         k_reset, k_run = jax.random.split(rng)
         state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes),
                                                        regime)
+        carry = init_carry(episodes) if init_carry is not None else ()
 
-        def body(carry, k):
-            state, alive, totals = carry
-            if random_policy:
-                action = jax.random.uniform(k, (episodes, 2), minval=-1.0, maxval=1.0)
-                info = {}
-            else:
-                action, _, info = trainer.act(params, model_params, state.obs, k,
-                                              deterministic=True,
-                                              noise_model=state.info["noise_model"])
+        def body(loop, k):
+            state, carry, alive, totals = loop
+            action, carry, info = act(params, carry, state.obs, state.info["noise_model"], k)
             nxt = jax.vmap(env.step)(state, action)
             live = alive.astype(jnp.float32)
             speed = nxt.metrics["speed"]
@@ -74,20 +77,76 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
                 "alert_sum": totals["alert_sum"] + live * alert,
             }
             alive = alive & (nxt.done == 0)
+            trace = {"true_position": nxt.metrics["true_position"],
+                     "noisy_position": nxt.metrics["noisy_position"], "alive": live}
+            if record:
+                trace.update(protection_level=pl, alert=alert)
+                if "image" in state.obs:
+                    trace["frame"] = state.obs["image"][:, -1]  # what the policy saw
             # a finished episode's env keeps stepping (its results are no longer counted)
-            return (nxt, alive, totals), (nxt.metrics["true_position"],
-                                          nxt.metrics["noisy_position"], live)
+            return (nxt, carry, alive, totals), trace
 
         zeros = jnp.zeros(episodes)
         totals = dict(zip(["return", "success", "collision", "steps", "speed_sum", "max_speed",
                            "pl_sum", "alert_sum"], [zeros] * 8))
-        (_, _, totals), (true_xy, noisy_xy, live) = jax.lax.scan(
-            body, (state, jnp.ones(episodes, bool), totals), jax.random.split(k_run, steps))
+        (_, _, _, totals), traces = jax.lax.scan(
+            body, (state, carry, jnp.ones(episodes, bool), totals),
+            jax.random.split(k_run, steps))
         totals["goal"] = state.info["goal"]
         totals["start"] = state.metrics["true_position"]
-        return totals, {"true_position": true_xy, "noisy_position": noisy_xy, "alive": live}
+        if record:
+            traces["reset_state"] = state  # the map's background in videos
+        return totals, traces
 
-    return jax.jit(evaluate), env
+    return jax.jit(run)
+
+
+def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
+                   random_policy: bool = False, record: bool = False):
+    """A trained agent's test loop: `(evaluate(params, model_params, rng, regime), env)`, the
+    agent acting with its mean action and, when its config has it, the EIRM shield.
+    `random_policy=True` plays uniformly random actions instead (the baseline of tests); it
+    needs no camera, so its env does not render."""
+    c = trainer.config
+    env = envs.make(scene or c.scene, image_height=c.image_height, image_width=c.image_width,
+                    noise=c.noise, render=not random_policy)
+
+    def act(params, carry, obs, noise_model, k):
+        if random_policy:
+            return jax.random.uniform(k, (episodes, 2), minval=-1.0, maxval=1.0), carry, {}
+        action, _, info = trainer.act(params[0], params[1], obs, k, deterministic=True,
+                                      noise_model=noise_model)
+        return action, carry, info
+
+    run = make_episodes(env, episodes, act, record=record)
+    return (lambda params, model_params, rng, regime: run((params, model_params), rng, regime)), env
+
+
+def make_controller_evaluator(controller: str, scene: str, episodes: int, image_height: int = 128,
+                              image_width: int = 160, render: bool = False,
+                              record: bool = False, controller_config=None):
+    """A non-learning controller's test loop (`--controller`): `(evaluate(rng, regime), env)`.
+    The env renders only when `render` (MPC-CBF senses with the rangefinder, not the camera).
+    `controller_config`: the controller's settings (default `mpc_cbf.MPCCBFConfig()`)."""
+    from eirm_jax import mpc_cbf
+
+    if controller not in CONTROLLERS:
+        from eirm_jax.config import refuse
+
+        refuse("controller", controller, ", ".join(CONTROLLERS))
+    env = envs.make(scene, image_height=image_height, image_width=image_width, render=render)
+    _, init, act_mpc = mpc_cbf.make_policy(env, controller_config or mpc_cbf.MPCCBFConfig())
+
+    def act(params, plans, obs, noise_model, k):
+        action, plans = act_mpc(plans, obs, k)
+        return action, plans, {}
+
+    run = make_episodes(env, episodes, act, init_carry=init, record=record)
+    return (lambda rng, regime: run((), rng, regime)), env
+
+
+CONTROLLERS = ("mpc_cbf",)
+"""Non-learning controllers `python -m eirm_jax.evaluate --controller` tests."""
 
 
 def summarize(totals) -> dict:
@@ -109,20 +168,33 @@ def summarize(totals) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """Test a trained run's checkpoint over scenes and noise levels."""
+    """Test a trained run's checkpoint, or a non-learning controller, over scenes and noise
+    levels."""
 
-    run: str
-    """Training output directory (the --out of eirm_jax.train: config.json, checkpoints/)."""
+    run: Optional[str] = None
+    """Training output directory (the --out of eirm_jax.train: config.json, checkpoints/).
+    Required unless --controller."""
+    controller: Optional[str] = None
+    """Test a non-learning controller instead of a trained run: mpc_cbf."""
     noise: str = "level0,level1,level2"
     """Comma-separated noise presets (Table I); default the three test levels."""
     scenes: Optional[str] = None
-    """Comma-separated registered scenes; default the training scene."""
+    """Comma-separated registered scenes; default the training scene (office for a
+    controller)."""
     episodes: int = 100
     """Episodes per scene, noise level and seed, run in parallel."""
+    seeds: str = "0"
+    """A controller's seeds (its sampling and the episode keys); a run tests its own seeds."""
     checkpoint: Optional[int] = None
     """Checkpoint number (the chunk it was written after); default the latest."""
     out: Optional[str] = None
-    """JSON-lines file for the results (replaced atomically); default <run>/test.jsonl."""
+    """JSON-lines file for the results (replaced atomically); default <run>/test.jsonl, or
+    <controller>_test.jsonl in the working directory."""
+    video: Optional[str] = None
+    """Also write a video of a few test episodes to this .gif (or .mp4, with ffmpeg): the
+    fisheye view, the map with the true and the received path, PL against AL."""
+    video_episodes: int = 2
+    """Episodes in the video (first scene, first noise level, first seed)."""
 
 
 def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> list[dict]:
@@ -152,7 +224,7 @@ def _names(flag: str, value: str, allowed) -> list[str]:
     return names
 
 
-def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
+def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[dict]:
     """Restores the checkpoint and evaluates every (scene, noise, seed); returns the rows.
 
     Episode keys follow the training run's own evaluations (10,000 + seed + env step), so the
@@ -165,7 +237,19 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
 
     if not isinstance(ec.episodes, int) or ec.episodes <= 0:
         refuse("episodes", ec.episodes, "a positive integer")
+    if not isinstance(ec.video_episodes, int) or ec.video_episodes <= 0:
+        refuse("video_episodes", ec.video_episodes, "a positive integer")
+    if ec.video is not None:
+        from eirm_jax.video import check_video_path
+
+        check_video_path(ec.video)
     noises = _names("noise", ec.noise, noise_lib.PRESET_NAMES)
+    if ec.controller is not None:
+        if ec.run is not None:
+            refuse("run", ec.run, "no --run with --controller (a controller has no training)")
+        return _evaluate_controller(ec, noises, log, controller_config)
+    if ec.run is None:
+        refuse("run", None, "a training output directory, or --controller mpc_cbf")
     run_dir = pathlib.Path(ec.run)
     cfg_path, ckpt_dir = run_dir / "config.json", run_dir / "checkpoints"
     if not cfg_path.is_file():
@@ -209,6 +293,70 @@ def run_evaluation(ec: EvalConfig, log=print) -> list[dict]:
     out = pathlib.Path(ec.out) if ec.out else run_dir / "test.jsonl"
     write_text_atomic(out, "".join(json.dumps(r) + "\n" for r in rows))
     log(f"results in {out}")
+    if ec.video is not None:
+        from eirm_jax.video import write_video
+
+        evaluate, env = make_evaluator(trainer, ec.video_episodes, scenes[0], record=True)
+        pick = (lambda x: x[0]) if len(seeds) > 1 else (lambda x: x)  # noqa: E731
+        mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
+        rng = jax.random.PRNGKey(10_000 + seeds[0] + env_step)
+        totals, traces = evaluate(jax.tree.map(pick, state.params), mp, rng,
+                                  jnp.int32(noise_lib.regime_index(noises[0])))
+        write_video(ec.video, env, rng, totals, traces, config.alert_limit,
+                    f"{config.algo} (seed {seeds[0]}, step {env_step:,}), {scenes[0]}, {noises[0]}")
+        log(f"video in {ec.video}")
+    return rows
+
+
+def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_config=None
+                         ) -> list[dict]:
+    from envs import noise as noise_lib
+    from eirm_jax.checkpoint import write_text_atomic
+    from eirm_jax.config import refuse
+
+    if ec.controller not in CONTROLLERS:
+        refuse("controller", ec.controller, ", ".join(CONTROLLERS))
+    if ec.checkpoint is not None:
+        refuse("checkpoint", ec.checkpoint, "none with --controller (nothing was trained)")
+    try:
+        seeds = [int(x) for x in ec.seeds.split(",") if x.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds:
+        refuse("seeds", ec.seeds, "comma-separated integers")
+    scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else ["office"]
+    log(f"{ec.controller}: {ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise "
+        "level")
+    rows = []
+    for scene in scenes:
+        evaluate, _ = make_controller_evaluator(ec.controller, scene, ec.episodes,
+                                                controller_config=controller_config)
+        for noise in noises:
+            regime = jnp.int32(noise_lib.regime_index(noise))
+            for seed in seeds:
+                t0 = time.perf_counter()
+                totals, _ = evaluate(jax.random.PRNGKey(10_000 + seed), regime)
+                totals = jax.block_until_ready(totals)
+                row = dict(step=0, seed=seed, noise=noise, scene=scene, algo=ec.controller,
+                           **summarize(totals), wall_s=time.perf_counter() - t0)
+                rows.append(row)
+                log(f"{scene:>8} {noise:>7} seed {seed}: SR {row['success_rate']:.2f}  "
+                    f"CR {row['collision_rate']:.2f}  AV {row['average_velocity']:.2f} m/s  "
+                    f"MV {row['max_velocity']:.2f} m/s  reward {row['episode_reward']:.1f}")
+    out = pathlib.Path(ec.out) if ec.out else pathlib.Path(f"{ec.controller}_test.jsonl")
+    write_text_atomic(out, "".join(json.dumps(r) + "\n" for r in rows))
+    log(f"results in {out}")
+    if ec.video is not None:
+        from eirm_jax.video import write_video
+
+        evaluate, env = make_controller_evaluator(ec.controller, scenes[0], ec.video_episodes,
+                                                  render=True, record=True,
+                                                  controller_config=controller_config)
+        rng = jax.random.PRNGKey(10_000 + seeds[0])
+        totals, traces = evaluate(rng, jnp.int32(noise_lib.regime_index(noises[0])))
+        write_video(ec.video, env, rng, totals, traces, None,
+                    f"{ec.controller} (seed {seeds[0]}), {scenes[0]}, {noises[0]}")
+        log(f"video in {ec.video}")
     return rows
 
 

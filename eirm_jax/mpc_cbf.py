@@ -12,14 +12,25 @@ Optimiser: the cross-entropy method over control sequences (a sampling method). 
 barrier is a minimum over 64 ray points of a box distance, non-smooth and often active, where a
 gradient method needs care at every kink; CEM only evaluates the cost, vectorises over samples,
 horizon and obstacle points as array dimensions, and runs under `vmap` over episodes with a fixed
-amount of work per step (jit-friendly). The barrier condition is enforced by a large penalty per
-violation, so a sequence that keeps it always beats one that breaks it; the first control of the
-best sequence found runs (receding horizon), and the distribution is warm-started from the
+amount of work per step (jit-friendly). Feasibility comes first: a plan that breaks the barrier
+condition anywhere on the horizon pays a constant larger than any tracking cost plus a penalty
+per unit of violation, so a plan that keeps it always beats one that breaks it, and stopping (a
+plan among the fixed candidates) always keeps it. Besides the sampled plans, 25 constant-control
+plans (turning in place, arcs, straight lines) are scored at every decision. The first control of
+the best plan found runs (receding horizon); the sampling distribution is warm-started from the
 previous plan shifted by one step.
 
-h(s) is the clearance of the chassis rectangle at the predicted pose: the smallest distance from
-the rectangle (half-length, half-width of the robot) to the sensed obstacle points, minus a
-safety margin.
+Cost: distance to the goal summed over the horizon plus a terminal weight, a heading term
+1 - cos(bearing of the goal) (without it a goal behind the robot is a local minimum: turning in
+place does not change the distance), and control effort.
+
+h(s) is the clearance of the chassis rectangle at the predicted pose ("box": the smallest
+distance from the rectangle to the sensed obstacle points, minus a safety margin), or of its
+circumscribed circle ("circle").
+
+Known limit (BENCHMARKS.md): a short-horizon planner with no map gets stuck behind the office's
+desk legs and in pockets it cannot turn out of (the robot cannot reverse): most failures are
+time-outs, not collisions.
 """
 
 from __future__ import annotations
@@ -50,8 +61,16 @@ class MPCCBFConfig:
     """CBF decay rate: h(s_{k+1}) >= (1 - mu) h(s_k), 0 < mu <= 1."""
     margin: float = 0.1
     """Safety margin (m) subtracted from the clearance in h."""
+    footprint: str = "box"
+    """The robot's shape in h: "circle", the chassis rectangle's circumscribed circle (turning
+    in place never changes h, so a robot that stopped can always turn away: no corner
+    deadlocks), or "box", the rectangle itself (tighter; it can wedge itself in a corner)."""
     goal_weight: float = 1.0
-    """Weight of the squared distance to the goal, summed over the horizon."""
+    """Weight of the distance to the goal, summed over the horizon."""
+    terminal_weight: float = 4.0
+    """Extra weight of the distance at the horizon's end (in units of one step's)."""
+    heading_weight: float = 1.0
+    """Weight of 1 - cos(bearing of the goal from the predicted heading), summed."""
     effort_weight: float = 0.05
     """Weight of the squared controls (normalised to [-1, 1])."""
     barrier_penalty: float = 1e4
@@ -66,9 +85,14 @@ class MPCCBFConfig:
                 raise invalid(f, v, "a positive integer")
         if self.elites > self.samples:
             raise invalid("elites", self.elites, f"<= samples ({self.samples})")
+        if self.samples < 26:
+            raise invalid("samples", self.samples, ">= 26 (the mean and 25 primitives)")
+        if self.footprint not in ("circle", "box"):
+            raise invalid("footprint", self.footprint, "circle or box")
         if not 0 < self.mu <= 1:
             raise invalid("mu", self.mu, "0 < mu <= 1")
-        for f in ("margin", "goal_weight", "effort_weight", "barrier_penalty", "init_std"):
+        for f in ("margin", "goal_weight", "terminal_weight", "heading_weight", "effort_weight",
+                  "barrier_penalty", "init_std"):
             if not getattr(self, f) >= 0:
                 raise invalid(f, getattr(self, f), ">= 0")
 
@@ -127,21 +151,38 @@ class MPCCBF:
         c, s = jnp.cos(poses[:, 2])[:, None], jnp.sin(poses[:, 2])[:, None]
         local = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]],
                           -1)
-        dist = jnp.where(valid[None], box_distance(local, self.half_length, self.half_width),
-                         jnp.inf)
+        if self.config.footprint == "circle":
+            shape = jnp.linalg.norm(local, axis=-1) - jnp.hypot(self.half_length, self.half_width)
+        else:
+            shape = box_distance(local, self.half_length, self.half_width)
+        dist = jnp.where(valid[None], shape, jnp.inf)
         return jnp.minimum(jnp.min(dist, axis=1), self.max_range) - self.config.margin
 
     def _cost(self, controls, goal, obstacles, valid):
         c = self.config
         poses = self._rollout(controls)
-        tracking = jnp.sum(jnp.sum((poses[:, :2] - goal) ** 2, -1))
+        dist = jnp.linalg.norm(poses[:, :2] - goal, axis=-1)
+        tracking = jnp.sum(dist) + c.terminal_weight * dist[-1]
+        # facing the goal: a goal behind the robot is a local minimum of distance alone (turning
+        # in place does not change it), which this term removes
+        bearing = jnp.arctan2(goal[1] - poses[:, 1], goal[0] - poses[:, 0]) - poses[:, 2]
+        tracking = tracking + c.heading_weight * jnp.sum(1.0 - jnp.cos(bearing))
         effort = jnp.sum(controls ** 2)
         h = self._barrier(poses, obstacles, valid)
         violation = jnp.maximum((1.0 - c.mu) * h[:-1] - h[1:], 0.0)  # discrete CBF condition
-        # a pose already inside the margin must not get worse; a collision costs most
-        crash = jnp.maximum(-h[1:], 0.0)
+        crash = jnp.maximum(-h[1:], 0.0)  # a collision costs most
+        # feasibility first: any plan that keeps the condition beats every plan that breaks it
+        broken = jnp.any(violation > 1e-6)
         return (c.goal_weight * tracking + c.effort_weight * effort
-                + c.barrier_penalty * (jnp.sum(violation) + 10.0 * jnp.sum(crash)))
+                + c.barrier_penalty * (broken + jnp.sum(violation) + 10.0 * jnp.sum(crash)))
+
+    def primitives(self):
+        """Constant-control plans (normalised v x w on a 5 x 5 grid) tried at every decision
+        besides the sampled ones: turning in place and the arcs that escape a corner are always
+        among the candidates."""
+        grid = jnp.linspace(-1.0, 1.0, 5)
+        vw = jnp.stack(jnp.meshgrid(grid, grid, indexing="ij"), -1).reshape(-1, 2)
+        return jnp.broadcast_to(vw[:, None], (vw.shape[0], self.config.horizon, 2))
 
     def act(self, plan: PlanState, state, ranges, rng):
         """One decision for one episode: (plan, noisy state (S,), ranges (num_rays,), key) ->
@@ -155,10 +196,13 @@ class MPCCBF:
             [jnp.cos(self.ray_angles), jnp.sin(self.ray_angles)], -1)
         cost_fn = jax.vmap(lambda u: self._cost(u, goal, obstacles, valid))
 
+        fixed = self.primitives()
+
         def cem(carry, k):
             mean, std, best_u, best_cost = carry
             u = jnp.clip(mean + std * jax.random.normal(k, (c.samples,) + mean.shape), -1.0, 1.0)
             u = u.at[0].set(mean)  # the current mean is always a candidate
+            u = u.at[1:1 + fixed.shape[0]].set(fixed)
             costs = cost_fn(u)
             order = jnp.argsort(costs)
             elite = u[order[:c.elites]]

@@ -30,7 +30,7 @@ import numpy as np
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 # Fields that may differ between a run and its resumption.
-RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes",
+RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes", "out",
              "eval_noise", "checkpoint_buffers", "time_limit_s"}
 # State leaves a checkpoint leaves out with --checkpoint-buffers False.
 BUFFERS = (".real", ".virtual")

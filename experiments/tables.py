@@ -18,7 +18,7 @@ import numpy as np
 
 METRICS = ("success_rate", "collision_rate", "average_velocity", "max_velocity")
 HEADS = {"success_rate": "SR", "collision_rate": "CR", "average_velocity": "AV (m/s)",
-         "max_velocity": "MV (m/s)", "alert_rate": "alert", "ct_ms": "CT (ms)"}
+         "max_velocity": "MV (m/s)", "alert_rate": "alert", "ct_s": "CT (s)"}
 
 
 def read_rows(path: str | pathlib.Path, scene: str | None = None, last_step: bool = True

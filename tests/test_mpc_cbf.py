@@ -1,6 +1,7 @@
-"""The MPC-CBF draft's pieces (issue 11): box clearance against NumPy, unicycle predictions
-against the closed form, and the barrier preferring the plan that keeps away from an obstacle.
-(Its closed-loop success rate is a benchmark, not a test.)"""
+"""MPC-CBF (issue 11): box clearance against NumPy, unicycle predictions against the closed form,
+the barrier preferring the plan that keeps away from an obstacle, the CBF condition kept from
+the safety boundary, and the test command's refusals. (Its closed-loop success rate is a
+benchmark, not a test.)"""
 
 import jax
 import jax.numpy as jnp
@@ -63,3 +64,68 @@ def test_config_refuses_bad_values():
         MPCCBFConfig(mu=0)
     with pytest.raises(ValueError, match="elites=300 is invalid"):
         MPCCBFConfig(elites=300)
+
+
+def _boundary_scan(ctrl, rng):
+    """Random rangefinder ranges with h(s_0) = 0 exactly: every ray's point at least the margin
+    from the chassis rectangle, one ray's exactly at it (found by bisection along the ray)."""
+    angles = np.asarray(ctrl.ray_angles, np.float64)
+    mount = np.asarray(ctrl.mount, np.float64)
+    target = ctrl.config.margin
+
+    def gap(i, r):
+        p = mount + r * np.array([np.cos(angles[i]), np.sin(angles[i])])
+        out = np.maximum(np.abs(p) - [ctrl.half_length, ctrl.half_width], 0.0)
+        return np.hypot(*out)
+
+    def at_margin(i):
+        lo, hi = 0.0, 3.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if gap(i, mid) < target else (lo, mid)
+        return hi
+
+    ranges = rng.uniform(0.45, 3.0, angles.size)
+    for i in range(angles.size):
+        ranges[i] = max(ranges[i], at_margin(i) + 1e-4)
+    j = rng.integers(angles.size)
+    ranges[j] = at_margin(j)
+    return jnp.asarray(ranges, jnp.float32)
+
+
+def test_cbf_never_drives_a_boundary_state_inside(ctrl):
+    """The discrete CBF condition h(s_1) >= (1 - mu) h(s_0) with h(s_0) = 0: on random rangefinder
+    scans that put the robot exactly on the safety boundary, the chosen action's predicted next
+    pose never has h < 0, whatever the goal."""
+    rng = np.random.default_rng(1)
+    directions = jnp.stack([jnp.cos(ctrl.ray_angles), jnp.sin(ctrl.ray_angles)], -1)
+    act = jax.jit(ctrl.act)
+    moved = 0
+    for case in range(12):
+        ranges = _boundary_scan(ctrl, rng)
+        points = ctrl.mount + ranges[:, None] * directions
+        valid = ranges < ctrl.max_range
+        assert abs(float(ctrl._barrier(jnp.zeros((0, 3)), points, valid)[0])) < 1e-4
+        d, phi = rng.uniform(1.0, 6.0), rng.uniform(-np.pi, np.pi)
+        state = jnp.zeros(8).at[ctrl.dd].set(d / ctrl.d_max).at[ctrl.dphi].set(phi / np.pi)
+        action, _ = act(ctrl.init(), state, ranges, jax.random.PRNGKey(case))
+        h = ctrl._barrier(ctrl._rollout(action[None]), points, valid)
+        assert float(h[1]) >= -1e-4, (case, float(h[1]), np.asarray(action))
+        moved += float(action[0]) > -0.99  # cases where it drove on rather than stopped
+    assert moved > 0  # not passed by a controller that only ever stands still
+
+
+def test_controller_cli_refuses_bad_input(capsys):
+    """(The controller's full test run, its rows and table, is exercised by the reproduction
+    smoke test in tests/test_train.py.)"""
+    from eirm_jax.evaluate import main
+
+    for args, message in [(["--controller", "pid"], "--controller='pid'"),
+                          (["--controller", "mpc_cbf", "--run", "x"], "--run='x'"),
+                          (["--controller", "mpc_cbf", "--seeds", "a"], "--seeds='a'"),
+                          (["--controller", "mpc_cbf", "--checkpoint", "3"], "--checkpoint=3"),
+                          (["--controller", "mpc_cbf", "--video", "v.avi"], "--video='v.avi'"),
+                          ([], "--run=None")]:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err

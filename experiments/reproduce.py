@@ -1,0 +1,528 @@
+"""The paper's comparison in one command: train what is missing, test every method with the
+Table IV protocol, write the table and Figs. 5-9.
+
+    python -m experiments.reproduce --scene office --seeds 0,1,2 \
+        [--algos sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm] [--ablations] [--out DIR] [--smoke]
+
+Per learning method one training program with its seeds vmapped (`eirm_jax.train.run`, the
+GPU or CPU preset of `eirm_jax.config.resolve`, or the tiny `--smoke` size), in
+DIR/runs/<scene>_<algo>/. Resumable: a finished run (DIR/runs/.../reproduced.json) is reused, an
+interrupted one (checkpoints, no marker) continues from its last checkpoint, and test rows
+already written for a run's final step are reused. Tests: the run's own final evaluation is the
+Table IV protocol (100 episodes at level 0/1/2, the episode keys of `python -m eirm_jax.evaluate`);
+the maze zero-shot test is `run_evaluation(--scenes maze, 20 episodes)`; MPC-CBF is tested by
+`python -m eirm_jax.evaluate --controller mpc_cbf`'s code on the same levels. CT (computing time
+per 200-decision episode) is 200 x the batch-1 latency of the deployed act function, measured here.
+
+DIR receives: table4.md, fig5_training.png, fig6_pl_al.png, fig7_maze.png,
+fig8_trajectories.png, fig9_ablation.png (with --ablations) and summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import statistics
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from experiments.tables import markdown, read_rows, summarize  # noqa: E402
+
+METHODS = ("sac", "sac_lag", "mbpo", "smbpo", "mpc_cbf", "eirm")
+ABLATIONS = ("eirm_wo_nu", "eirm_wo_eu", "mbpo")  # Fig. 9: w/o NU, w/o EU, w/o EIRM
+LEVELS = ("level0", "level1", "level2")
+CONTROLLERS = ("mpc_cbf",)
+
+# Table IV of the paper, scenario (a) office and (b) canteen: {method: {level: {metric: mean}}}.
+_PAPER_ROWS = {
+    "office": {
+        "sac": ([.70, .63, .60], [.27, .32, .33], [1.10, 1.08, 1.06], [1.22, 1.20, 1.20], [.48, .49, .52]),
+        "sac_lag": ([.72, .67, .64], [.25, .28, .31], [1.12, 1.11, 1.09], [1.20, 1.19, 1.19], [.53, .54, .54]),
+        "mbpo": ([.86, .78, .69], [.11, .23, .29], [1.08, 1.07, 1.05], [1.19, 1.18, 1.18], [.54, .54, .56]),
+        "smbpo": ([.94, .88, .81], [.05, .07, .14], [1.00, 1.01, 1.00], [1.18, 1.18, 1.19], [.55, .56, .56]),
+        "mpc_cbf": ([.93, .87, .77], [.05, .09, .19], [1.03, 1.02, 1.01], [1.18, 1.17, 1.15], [.54, .54, .55]),
+        "eirm": ([.98, .95, .92], [.00, .02, .02], [1.00, .99, .97], [1.19, 1.19, 1.18], [.55, .55, .57]),
+    },
+    "canteen": {
+        "sac": ([.61, .58, .57], [.27, .31, .33], [1.00, 1.09, 1.08], [1.21, 1.20, 1.15], [.67, .68, .70]),
+        "sac_lag": ([.69, .64, .60], [.30, .32, .38], [.89, .87, .83], [1.22, 1.18, 1.16], [.57, .59, .60]),
+        "mbpo": ([.63, .57, .56], [.32, .37, .41], [.90, .89, .89], [1.23, 1.21, 1.20], [.63, .64, .66]),
+        "smbpo": ([.85, .67, .60], [.12, .29, .35], [.89, .88, .88], [1.21, 1.20, 1.20], [.66, .68, .68]),
+        "mpc_cbf": ([.81, .65, .59], [.15, .31, .38], [.92, .91, .89], [1.18, 1.16, 1.14], [.66, .67, .67]),
+        "eirm": ([.90, .73, .66], [.09, .21, .34], [.89, .86, .80], [1.20, 1.19, 1.18], [.68, .69, .69]),
+    },
+}
+METRICS = ("success_rate", "collision_rate", "average_velocity", "max_velocity", "ct_s")
+PAPER = {scene: {m: {lvl: {k: vals[i] for k, vals in zip(METRICS, cols)}
+                     for i, lvl in enumerate(LEVELS)} for m, cols in rows.items()}
+         for scene, rows in _PAPER_ROWS.items()}
+
+SMOKE = dict(image_height=8, image_width=10, num_envs=2, iterations_per_chunk=10,
+             updates_per_iteration=2, warmup_steps=20, buffer_size=400, virtual_buffer_size=200,
+             batch_size=16, model_batch_size=16, rollout_batch=16, latent_size=16,
+             hidden_sizes=(32, 32), model_hidden=(32, 32), channels=(4, 4, 4), total_steps=60,
+             eval_episodes=2, checkpoint_every=1, gamma=0.99)
+"""--smoke: a CPU run of every stage in a few minutes (numbers meaningless)."""
+
+
+def smoke_controller():
+    from eirm_jax.mpc_cbf import MPCCBFConfig
+
+    return MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4)
+
+
+@dataclasses.dataclass
+class Plan:
+    scene: str
+    seeds: tuple[int, ...]
+    algos: tuple[str, ...]
+    ablations: tuple[str, ...]
+    out: pathlib.Path
+    smoke: bool
+    episodes: int
+    maze_episodes: int
+    total_steps: int | None
+    time_limit_s: float | None
+
+    @property
+    def learners(self) -> tuple[str, ...]:
+        names = [a for a in self.algos if a not in CONTROLLERS]
+        return tuple(dict.fromkeys(names + [a for a in self.ablations]))
+
+
+def parse(argv=None) -> Plan:
+    from eirm_jax.algorithms import NAMES
+    from eirm_jax.config import refuse
+    import envs
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", default="office")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--algos", default=",".join(METHODS))
+    ap.add_argument("--ablations", nargs="?", const=",".join(ABLATIONS), default="",
+                    help=f"also train the ablations (default list: {','.join(ABLATIONS)})")
+    ap.add_argument("--out", default="reproduction")
+    ap.add_argument("--smoke", action="store_true", help="tiny CPU size, every stage")
+    ap.add_argument("--episodes", type=int, default=None, help="test episodes per level (100)")
+    ap.add_argument("--maze-episodes", type=int, default=None, help="maze episodes per level (20)")
+    ap.add_argument("--total-steps", type=int, default=None, help="env steps per seed")
+    ap.add_argument("--time-limit-s", type=float, default=None, help="per training run")
+    a = ap.parse_args(argv)
+    if a.scene not in envs.registered():
+        refuse("scene", a.scene, ", ".join(envs.registered()))
+    try:
+        seeds = tuple(int(s) for s in a.seeds.split(","))
+    except ValueError:
+        seeds = ()
+    if not seeds or len(set(seeds)) != len(seeds):
+        refuse("seeds", a.seeds, "distinct comma-separated integers")
+    allowed = tuple(NAMES) + CONTROLLERS
+    algos = tuple(x for x in a.algos.split(",") if x)
+    if not algos or any(x not in allowed for x in algos):
+        refuse("algos", a.algos, ", ".join(allowed))
+    ablations = tuple(x for x in a.ablations.split(",") if x)
+    if any(x not in NAMES for x in ablations):
+        refuse("ablations", a.ablations, ", ".join(NAMES))
+    for flag in ("episodes", "maze_episodes", "total_steps"):
+        v = getattr(a, flag)
+        if v is not None and v <= 0:
+            refuse(flag, v, "a positive integer")
+    return Plan(a.scene, seeds, algos, ablations, pathlib.Path(a.out), a.smoke,
+                a.episodes or (2 if a.smoke else 100), a.maze_episodes or (2 if a.smoke else 20),
+                a.total_steps, a.time_limit_s)
+
+
+# ----------------------------------------------------------------------------- stages
+def train(plan: Plan, algo: str, log) -> dict:
+    """Trains one method (reused if finished, resumed if interrupted); returns its record."""
+    from eirm_jax.config import TrainConfig
+    from eirm_jax.train import run
+
+    d = plan.out / "runs" / f"{plan.scene}_{algo}"
+    marker = d / "reproduced.json"
+    if marker.is_file():
+        log(f"{algo}: finished earlier, reused ({d})")
+        return json.loads(marker.read_text())
+    resume = (d / "checkpoints").is_dir() and any((d / "checkpoints").iterdir())
+    if resume:  # an interrupted run continues with the config it was started with
+        from eirm_jax.checkpoint import load_config_json
+
+        cfg = dataclasses.replace(TrainConfig.from_dict(load_config_json(d / "config.json")),
+                                  resume=True, out=str(d))
+        if cfg.algo != algo or cfg.scene != plan.scene:
+            raise ValueError(f"{d} holds a {cfg.algo} run on {cfg.scene}, not {algo} on "
+                             f"{plan.scene}; move it away or choose another --out")
+    else:
+        kw = dict(SMOKE) if plan.smoke else {}
+        if plan.total_steps:
+            kw["total_steps"] = plan.total_steps
+        kw["eval_episodes"] = plan.episodes
+        cfg = TrainConfig(scene=plan.scene, algo=algo, seeds=",".join(map(str, plan.seeds)),
+                          out=str(d), time_limit_s=plan.time_limit_s,
+                          eval_noise=",".join(LEVELS), **kw)
+    log(f"{algo}: {'resuming' if resume else 'training'} in {d}")
+    summary = run(cfg, log=lambda m: log(f"  {algo}: {m}"))
+    record = {"algo": algo, "out": str(d), "total_s": summary["total_s"],
+              "train_loop_s": summary["train_loop_s"], "chunks": summary["chunks"],
+              "final_step": summary["final_eval"][0]["step"] if summary["final_eval"] else None,
+              "resumed": resume}
+    from eirm_jax.checkpoint import write_text_atomic
+
+    write_text_atomic(marker, json.dumps(record, indent=1))
+    return record
+
+
+def maze_test(plan: Plan, algo: str, log) -> list[dict]:
+    from eirm_jax.checkpoint import write_text_atomic
+    from eirm_jax.evaluate import EvalConfig, run_evaluation
+
+    d = plan.out / "runs" / f"{plan.scene}_{algo}"
+    out = d / "maze.jsonl"
+    if out.is_file():
+        return read_rows(out, last_step=False)
+    if algo in CONTROLLERS:
+        rows = run_evaluation(EvalConfig(controller=algo, scenes="maze", noise=",".join(LEVELS),
+                                         episodes=plan.maze_episodes,
+                                         seeds=",".join(map(str, plan.seeds)),
+                                         out=str(out) + ".tmp"),
+                              log=lambda m: None,
+                              controller_config=smoke_controller() if plan.smoke else None)
+    else:
+        rows = run_evaluation(EvalConfig(run=str(d), scenes="maze", noise=",".join(LEVELS),
+                                         episodes=plan.maze_episodes, out=str(out) + ".tmp"),
+                              log=lambda m: None)
+    write_text_atomic(out, "".join(json.dumps(r) + "\n" for r in rows))
+    pathlib.Path(str(out) + ".tmp").unlink(missing_ok=True)
+    log(f"{algo}: maze zero-shot SR " + " / ".join(
+        f"{np.mean([r['success_rate'] for r in rows if r['noise'] == lvl]):.2f}" for lvl in LEVELS))
+    return rows
+
+
+def controller_test(plan: Plan, algo: str, log) -> list[dict]:
+    from eirm_jax.evaluate import EvalConfig, run_evaluation
+
+    d = plan.out / "runs" / f"{plan.scene}_{algo}"
+    d.mkdir(parents=True, exist_ok=True)
+    out = d / "eval.jsonl"
+    if out.is_file():
+        return read_rows(out)
+    log(f"{algo}: testing ({plan.episodes} episodes x {len(LEVELS)} levels x "
+        f"{len(plan.seeds)} seeds)")
+    return run_evaluation(EvalConfig(controller=algo, scenes=plan.scene, noise=",".join(LEVELS),
+                                     episodes=plan.episodes,
+                                     seeds=",".join(map(str, plan.seeds)), out=str(out)),
+                          log=lambda m: None,
+                          controller_config=smoke_controller() if plan.smoke else None)
+
+
+def computing_time(plan: Plan, algo: str) -> float:
+    """CT: seconds per 200-decision episode at batch 1 (median of 50 jitted calls x 200)."""
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+
+    if algo in CONTROLLERS:
+        from eirm_jax import mpc_cbf
+
+        env = envs.make(plan.scene, image_height=8, image_width=10, render=False)
+        _, init, act = mpc_cbf.make_policy(env, smoke_controller() if plan.smoke
+                                           else mpc_cbf.MPCCBFConfig())
+        state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 1),
+                                                        jnp.int32(0))
+        fn = jax.jit(lambda p, o, k: act(p, o, k)[0])
+        args = lambda i: (init(1), state.obs, jax.random.PRNGKey(i))  # noqa: E731
+    else:
+        from eirm_jax.checkpoint import load_config_json
+        from eirm_jax.config import TrainConfig
+        from eirm_jax.trainer import Trainer
+
+        d = plan.out / "runs" / f"{plan.scene}_{algo}"
+        config = TrainConfig.from_dict(load_config_json(d / "config.json"))
+        trainer = Trainer(config)
+        ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))  # latency does not depend on weights
+        one = lambda x: x[:1]  # noqa: E731
+        obs = jax.tree.map(one, ts.env.obs)
+        nm = jax.tree.map(one, ts.env.info["noise_model"])
+        mp = ts.model.params if ts.model is not None else None
+        fn = jax.jit(lambda p, m, o, n, k: trainer.act(p, m, o, k, deterministic=True,
+                                                       noise_model=n)[0])
+        args = lambda i: (ts.params, mp, obs, nm, jax.random.PRNGKey(i))  # noqa: E731
+    jax.block_until_ready(fn(*args(0)))
+    lat = []
+    for i in range(50):
+        a = args(i)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*a))
+        lat.append(time.perf_counter() - t0)
+    return 200 * statistics.median(lat)
+
+
+# ----------------------------------------------------------------------------- figures
+def _curves(rows, key):
+    seeds = sorted({r["seed"] for r in rows})
+    curves = []
+    for s in seeds:
+        pts = [(r["step"], r[key]) for r in rows if r["seed"] == s and r.get(key) is not None]
+        if pts:
+            x, y = np.array(pts, float).T
+            w = max(1, len(y) // 15)
+            curves.append((x[w - 1:], np.convolve(y, np.ones(w) / w, mode="valid")))
+    if not curves:
+        return None
+    n = min(len(c[1]) for c in curves)
+    return curves[0][0][-n:], np.stack([c[1][-n:] for c in curves])
+
+
+def _metrics(plan: Plan, algo: str) -> list[dict]:
+    f = plan.out / "runs" / f"{plan.scene}_{algo}" / "metrics.jsonl"
+    return [json.loads(x) for x in f.read_text().splitlines() if x] if f.is_file() else []
+
+
+def fig5(plan: Plan, path: pathlib.Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    for algo in [a for a in plan.algos if a not in CONTROLLERS]:
+        rows = _metrics(plan, algo)
+        for ax, key in zip(axes, ("episode_reward", "success_rate", "collision_rate")):
+            c = _curves(rows, key)
+            if c is None:
+                continue
+            x, ys = c
+            line, = ax.plot(x, ys.mean(0), label=algo)
+            if len(ys) > 1:
+                ax.fill_between(x, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2)
+    for ax, title in zip(axes, ("mean episode reward", "success rate", "collision rate")):
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("env steps")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Fig. 5 analogue: training in the {plan.scene} (mean and seed range)",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def fig6(plan: Plan, path: pathlib.Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    algo = "eirm" if "eirm" in plan.learners else next(
+        (a for a in plan.learners if _curves(_metrics(plan, a), "pl_mean")), None)
+    rows = _metrics(plan, algo) if algo else []
+    c = _curves(rows, "pl_mean")
+    if c is not None:
+        x, ys = c
+        ax.plot(x, ys.mean(0), label=f"PL ({algo}, mean of {len(ys)} seeds)")
+        if len(ys) > 1:
+            ax.fill_between(x, ys.min(0), ys.max(0), alpha=0.25)
+        ax.axhline(rows[0]["alert_limit"], color="red", ls="--", label="AL")
+        ax.set_yscale("log")
+        cfg = json.loads((plan.out / "runs" / f"{plan.scene}_{algo}" / "config.json").read_text())
+        if cfg.get("inject", "off") != "off":
+            lo, hi = cfg["inject_window"]
+            ax.axvspan(lo * cfg["total_steps"], hi * cfg["total_steps"], color="orange",
+                       alpha=0.15, label=f"{cfg['inject']} noise injected")
+    else:
+        ax.text(0.5, 0.5, "no model-based method trained", ha="center", transform=ax.transAxes)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("m")
+    ax.legend(fontsize=7)
+    ax.set_title("Fig. 6 analogue: protection level against alert limit", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def fig7(plan: Plan, maze: dict[str, list[dict]], path: pathlib.Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    names = list(maze)
+    width = 0.8 / max(len(names), 1)
+    for j, algo in enumerate(names):
+        s = summarize(maze[algo], ("success_rate", "collision_rate"))
+        for ax, key in zip(axes, ("success_rate", "collision_rate")):
+            means = [s.get(lvl, {}).get(key, (np.nan, 0, 0))[0] for lvl in LEVELS]
+            stds = [s.get(lvl, {}).get(key, (np.nan, 0, 0))[1] for lvl in LEVELS]
+            ax.bar(np.arange(3) + j * width, means, width, yerr=stds, label=algo)
+    for ax, title in zip(axes, ("success rate", "collision rate")):
+        ax.set_xticks(np.arange(3) + 0.4 - width / 2, LEVELS)
+        ax.set_ylim(0, 1)
+        ax.set_title(f"maze zero-shot ({plan.scene}-trained): {title}", fontsize=10)
+        ax.legend(fontsize=7)
+    fig.suptitle("Fig. 7 analogue", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def fig8(plan: Plan, path: pathlib.Path) -> None:
+    """Maze episodes of the first method (eirm when trained): true path and received positions."""
+    import jax
+    import jax.numpy as jnp
+    import matplotlib.pyplot as plt
+
+    from envs import noise as noise_lib
+    from envs.render import draw
+
+    algo = "eirm" if "eirm" in plan.learners else (plan.learners[0] if plan.learners else None)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6))
+    if algo is None:
+        for ax in axes:
+            ax.text(0.5, 0.5, "no trained method", ha="center", transform=ax.transAxes)
+    else:
+        from eirm_jax.checkpoint import Checkpointer, load_config_json
+        from eirm_jax.config import TrainConfig
+        from eirm_jax.evaluate import make_evaluator
+        from eirm_jax.trainer import Trainer, build
+
+        d = plan.out / "runs" / f"{plan.scene}_{algo}"
+        config = TrainConfig.from_dict(load_config_json(d / "config.json"))
+        trainer = Trainer(config)
+        init, _, keys, _ = build(trainer, config.seed_list, 1)
+        ck = Checkpointer(d / "checkpoints")
+        try:
+            state, _ = ck.restore(max(ck.manager.all_steps()), init(keys))
+        finally:
+            ck.close()
+        pick = (lambda x: x[0]) if len(config.seed_list) > 1 else (lambda x: x)  # noqa: E731
+        params = jax.tree.map(pick, state.params)
+        mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
+        evaluate, env = make_evaluator(trainer, 4, "maze", record=True)
+        for ax, lvl in zip(axes, LEVELS):
+            rng = jax.random.PRNGKey(20_000)
+            totals, tr = evaluate(params, mp, rng, jnp.int32(noise_lib.regime_index(lvl)))
+            st0 = jax.tree.map(lambda x: x[0], tr["reset_state"])
+            scratch = plt.figure()
+            draw(env, st0, ax, scratch.gca())
+            plt.close(scratch)
+            alive = np.asarray(tr["alive"]) > 0
+            true_xy, noisy = np.asarray(tr["true_position"]), np.asarray(tr["noisy_position"])
+            for i in range(alive.shape[1]):
+                m = alive[:, i]
+                ax.plot(true_xy[m, i, 0], true_xy[m, i, 1], color="k", lw=1.4)
+                ax.plot(noisy[m, i, 0], noisy[m, i, 1], color="tab:purple", lw=0.8, ls="--")
+                ax.plot(*np.asarray(totals["goal"][i]), marker="*", color="red", ms=9)
+            ax.set_title(f"{algo} in the maze, {lvl}: true (black) and received (purple)",
+                         fontsize=8)
+            if ax.get_legend() is not None:
+                ax.get_legend().remove()
+    fig.suptitle("Fig. 8 analogue", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def fig9(plan: Plan, path: pathlib.Path) -> dict:
+    """Reward ratio of each ablation to eirm at matched training stages (5 stages)."""
+    import matplotlib.pyplot as plt
+
+    base = _curves(_metrics(plan, "eirm"), "episode_reward")
+    ratios = {}
+    if base is not None:
+        bx, by = base[0], base[1].mean(0)
+        stages = np.linspace(bx.min(), bx.max(), 5)
+        ref = np.interp(stages, bx, by)
+        for algo in plan.ablations:
+            c = _curves(_metrics(plan, algo), "episode_reward")
+            if c is None:
+                continue
+            val = np.interp(stages, c[0], c[1].mean(0))
+            # the paper's "rate of the average value": rewards can be negative, so the ratio is
+            # taken on rewards shifted by the collision reward's magnitude (C2 = -100 per episode)
+            ratios[algo] = ((val + 200.0) / np.maximum(ref + 200.0, 1e-6)).tolist()
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    if ratios:
+        grid = np.array(list(ratios.values()))
+        im = ax.imshow(grid, cmap="RdYlGn", vmin=0.5, vmax=1.5, aspect="auto")
+        for (i, j), v in np.ndenumerate(grid):
+            ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=8)
+        ax.set_yticks(range(len(ratios)), list(ratios))
+        ax.set_xticks(range(5), [f"{int(s):,}" for s in stages])
+        ax.set_xlabel("training stage (env steps)")
+        fig.colorbar(im, ax=ax)
+    else:
+        ax.text(0.5, 0.5, "needs eirm and --ablations", ha="center", transform=ax.transAxes)
+    ax.set_title("Fig. 9 analogue: reward of each ablation / eirm's (reward + 200)",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return ratios
+
+
+# ----------------------------------------------------------------------------- driver
+def reproduce(plan: Plan, log=print) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from eirm_jax.checkpoint import write_text_atomic
+
+    t0 = time.perf_counter()
+    plan.out.mkdir(parents=True, exist_ok=True)
+    records, tests, maze, ct = {}, {}, {}, {}
+    for algo in plan.learners:
+        records[algo] = train(plan, algo, log)
+    for algo in plan.algos:
+        d = plan.out / "runs" / f"{plan.scene}_{algo}"
+        tests[algo] = (controller_test(plan, algo, log) if algo in CONTROLLERS
+                       else read_rows(d / "eval.jsonl"))
+        maze[algo] = maze_test(plan, algo, log)
+        ct[algo] = computing_time(plan, algo)
+    for algo in plan.ablations:
+        if algo not in tests:
+            tests[algo] = read_rows(plan.out / "runs" / f"{plan.scene}_{algo}" / "eval.jsonl")
+    tables = {}
+    for algo, rows in tests.items():
+        for r in rows:
+            r["ct_s"] = ct.get(algo)
+        tables[algo] = summarize(rows, METRICS)
+    paper = PAPER.get(plan.scene, {})
+    head = (f"# Table IV analogue: {plan.scene}, seeds {','.join(map(str, plan.seeds))}"
+            f"{' (SMOKE SIZE: numbers meaningless)' if plan.smoke else ''}\n\n"
+            "Mean (std over seeds); [paper] beside ours where the paper has the method. CT: "
+            "seconds per 200-decision episode at batch 1 on this machine (no std: one "
+            "measurement).\n\n")
+    maze_tables = {a: summarize(rows, METRICS[:4]) for a, rows in maze.items()}
+    text = (head + markdown(tables, METRICS, paper)
+            + f"\n## Maze zero-shot ({plan.maze_episodes} episodes per level and seed)\n\n"
+            + markdown(maze_tables, METRICS[:4]))
+    write_text_atomic(plan.out / "table4.md", text)
+    fig5(plan, plan.out / "fig5_training.png")
+    fig6(plan, plan.out / "fig6_pl_al.png")
+    fig7(plan, maze, plan.out / "fig7_maze.png")
+    fig8(plan, plan.out / "fig8_trajectories.png")
+    ratios = fig9(plan, plan.out / "fig9_ablation.png") if plan.ablations else None
+    import jax
+
+    summary = {"scene": plan.scene, "seeds": list(plan.seeds), "algos": list(plan.algos),
+               "ablations": list(plan.ablations), "smoke": plan.smoke,
+               "device": jax.devices()[0].device_kind, "wall_s": time.perf_counter() - t0,
+               "runs": records, "table4": tables, "maze": maze_tables, "ct_s": ct,
+               "ablation_reward_ratios": ratios}
+    write_text_atomic(plan.out / "summary.json", json.dumps(summary, indent=1))
+    log(f"reproduction in {plan.out} ({summary['wall_s']:.0f} s)")
+    return summary
+
+
+def main(argv=None) -> int:
+    from eirm_jax.checkpoint import CheckpointError
+
+    try:
+        plan = parse(argv)
+        reproduce(plan)
+    except (CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
