@@ -34,23 +34,22 @@ def median_time(fn, repeats):
     return statistics.median(times)
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--json", default=None)
-    p.add_argument("--repeats", type=int, default=200)
-    args = p.parse_args(argv)
+def bench(repeats=200, large_batch=4096, large_repeats=50) -> dict:
+    """{"device", "monitor_batch1", f"monitor_batch{large_batch}", "model_train_step_64x5"}:
+    each a {"seconds", "per_second"} median of `repeats` calls (`large_repeats` at the large
+    batch); the train step's batch is the model config's (64 per member, 5 members)."""
     model = EnsembleWorldModel(S, L, A, WorldModelConfig())
     ts = model.init_train_state(jax.random.PRNGKey(0))
     bias = im.bias_variance(np.full(2, -2.0), np.full(2, 2.0))
-    rows = {}
-    for batch in (1, 4096):
+    rows = {"device": jax.devices()[0].device_kind}
+    for batch in (1, large_batch):
         shape = () if batch == 1 else (batch,)
         s = jnp.asarray(np.random.default_rng(0).normal(size=shape + (S,)), jnp.float32)
         z = jnp.zeros(shape + (L,))
         a = jnp.zeros(shape + (A,))
         call = lambda: im.monitor(model, ts.params, s, z, a, bias_var=bias, alert_limit=0.5)
         jax.block_until_ready(call())
-        t = median_time(call, args.repeats if batch == 1 else 50)
+        t = median_time(call, repeats if batch == 1 else large_repeats)
         rows[f"monitor_batch{batch}"] = {"seconds": t, "per_second": batch / t}
     n, b = model.config.ensemble_size, model.config.batch_size
     rng = np.random.default_rng(1)
@@ -69,8 +68,18 @@ def main(argv=None):
         state["ts"], m = step(state["ts"], batch)
         return m["model/loss"]
 
-    t = median_time(one, args.repeats)
-    rows["model_train_step_64x5"] = {"seconds": t, "per_second": 1 / t}
+    t = median_time(one, repeats)
+    rows[f"model_train_step_{b}x{n}"] = {"seconds": t, "per_second": 1 / t}
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--json", default=None)
+    p.add_argument("--repeats", type=int, default=200)
+    args = p.parse_args(argv)
+    rows = bench(args.repeats)
+    rows.pop("device")
     device = jax.devices()[0].device_kind
     print(f"device: {device}")
     print("| measurement | time | rate |\n|---|---|---|")
