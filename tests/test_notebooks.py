@@ -96,7 +96,8 @@ class Case:
     notebook: str
     """File name under experiments/."""
     parameters: dict
-    """Overrides of the notebook's `parameters` cell that make it tiny."""
+    """Overrides of the notebook's `parameters` cell that make it tiny; a callable value is
+    called with the test's temporary folder (for an output folder, say)."""
     figures: int
     """Figures (image/png outputs) it must draw."""
     expect: str
@@ -117,7 +118,8 @@ def test_notebook_runs_and_draws(name, tmp_path):
     case = NOTEBOOKS[name]
     path = EXPERIMENTS / case.notebook
     before = path.read_bytes()
-    nb = execute(path, case.parameters, tmp_path)
+    parameters = {k: v(tmp_path) if callable(v) else v for k, v in case.parameters.items()}
+    nb = execute(path, parameters, tmp_path)
     assert path.read_bytes() == before, "the committed notebook was rewritten"
     assert figures(nb) >= case.figures, f"{case.notebook}: {figures(nb)} figures"
     assert case.expect in text(nb), f"{case.notebook}: no {case.expect!r} in its outputs"
