@@ -195,6 +195,8 @@ class EvalConfig:
     fisheye view, the map with the true and the received path, PL against AL."""
     video_episodes: int = 2
     """Episodes in the video (first scene, first noise level, first seed)."""
+    video_stride: int = 1
+    """Every how many decision steps a video frame is drawn (the last step always is)."""
 
 
 def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> list[dict]:
@@ -237,8 +239,9 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
 
     if not isinstance(ec.episodes, int) or ec.episodes <= 0:
         refuse("episodes", ec.episodes, "a positive integer")
-    if not isinstance(ec.video_episodes, int) or ec.video_episodes <= 0:
-        refuse("video_episodes", ec.video_episodes, "a positive integer")
+    for f in ("video_episodes", "video_stride"):
+        if not isinstance(getattr(ec, f), int) or getattr(ec, f) <= 0:
+            refuse(f, getattr(ec, f), "a positive integer")
     if ec.video is not None:
         from eirm_jax.video import check_video_path
 
@@ -302,8 +305,9 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
         rng = jax.random.PRNGKey(10_000 + seeds[0] + env_step)
         totals, traces = evaluate(jax.tree.map(pick, state.params), mp, rng,
                                   jnp.int32(noise_lib.regime_index(noises[0])))
-        write_video(ec.video, env, rng, totals, traces, config.alert_limit,
-                    f"{config.algo} (seed {seeds[0]}, step {env_step:,}), {scenes[0]}, {noises[0]}")
+        write_video(ec.video, env, totals, traces, config.alert_limit,
+                    f"{config.algo} (seed {seeds[0]}, step {env_step:,}), {scenes[0]}, {noises[0]}",
+                    stride=ec.video_stride)
         log(f"video in {ec.video}")
     return rows
 
@@ -354,8 +358,9 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
                                                   controller_config=controller_config)
         rng = jax.random.PRNGKey(10_000 + seeds[0])
         totals, traces = evaluate(rng, jnp.int32(noise_lib.regime_index(noises[0])))
-        write_video(ec.video, env, rng, totals, traces, None,
-                    f"{ec.controller} (seed {seeds[0]}), {scenes[0]}, {noises[0]}")
+        write_video(ec.video, env, totals, traces, None,
+                    f"{ec.controller} (seed {seeds[0]}), {scenes[0]}, {noises[0]}",
+                    stride=ec.video_stride)
         log(f"video in {ec.video}")
     return rows
 

@@ -34,10 +34,11 @@ def check_video_path(path: str) -> pathlib.Path:
     return p
 
 
-def write_video(path: str, env, rng, totals, traces, alert_limit, title: str,
-                fps: int = 10) -> int:
-    """Writes the recorded episodes (`make_episodes(..., record=True)` output, run with `rng`)
-    one after another; returns the number of frames."""
+def write_video(path: str, env, totals, traces, alert_limit, title: str,
+                fps: int = 10, stride: int = 1) -> int:
+    """Writes the recorded episodes (`make_episodes(..., record=True)` output)
+    one after another, a frame every `stride` decision steps and at each episode's last;
+    returns the number of frames."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -55,7 +56,8 @@ def write_video(path: str, env, rng, totals, traces, alert_limit, title: str,
     lengths = alive.sum(0).astype(int)
     success = np.asarray(totals["success"]) > 0
     collision = np.asarray(totals["collision"]) > 0
-    schedule = [(i, t) for i in range(episodes) for t in range(max(lengths[i], 1))]
+    schedule = [(i, t) for i in range(episodes) for t in range(max(lengths[i], 1))
+                if t % stride == 0 or t == max(lengths[i], 1) - 1]
 
     fig, (ax_cam, ax_map, ax_pl) = plt.subplots(
         1, 3, figsize=(15, 4.6), gridspec_kw={"width_ratios": [1, 1.25, 0.9]})
@@ -117,6 +119,7 @@ def write_video(path: str, env, rng, totals, traces, alert_limit, title: str,
         return []
 
     anim = animation.FuncAnimation(fig, frame, frames=len(schedule), blit=False)
+    fps = max(1, round(fps / stride))  # real time whatever the stride
     writer = (animation.PillowWriter(fps=fps) if p.suffix.lower() == ".gif"
               else animation.FFMpegWriter(fps=fps))
     tmp = p.with_name(p.stem + ".partial" + p.suffix)

@@ -41,20 +41,20 @@ CONTROLLERS = ("mpc_cbf",)
 # Table IV of the paper, scenario (a) office and (b) canteen: {method: {level: {metric: mean}}}.
 _PAPER_ROWS = {
     "office": {
-        "sac": ([.70, .63, .60], [.27, .32, .33], [1.10, 1.08, 1.06], [1.22, 1.20, 1.20], [.48, .49, .52]),
-        "sac_lag": ([.72, .67, .64], [.25, .28, .31], [1.12, 1.11, 1.09], [1.20, 1.19, 1.19], [.53, .54, .54]),
-        "mbpo": ([.86, .78, .69], [.11, .23, .29], [1.08, 1.07, 1.05], [1.19, 1.18, 1.18], [.54, .54, .56]),
-        "smbpo": ([.94, .88, .81], [.05, .07, .14], [1.00, 1.01, 1.00], [1.18, 1.18, 1.19], [.55, .56, .56]),
-        "mpc_cbf": ([.93, .87, .77], [.05, .09, .19], [1.03, 1.02, 1.01], [1.18, 1.17, 1.15], [.54, .54, .55]),
-        "eirm": ([.98, .95, .92], [.00, .02, .02], [1.00, .99, .97], [1.19, 1.19, 1.18], [.55, .55, .57]),
+        "sac": ([.70, .63, .60], [.27, .32, .33], [1.10, 1.08, 1.06], [1.22, 1.20, 1.20], [.48, .49, .52]),  # noqa: E501
+        "sac_lag": ([.72, .67, .64], [.25, .28, .31], [1.12, 1.11, 1.09], [1.20, 1.19, 1.19], [.53, .54, .54]),  # noqa: E501
+        "mbpo": ([.86, .78, .69], [.11, .23, .29], [1.08, 1.07, 1.05], [1.19, 1.18, 1.18], [.54, .54, .56]),  # noqa: E501
+        "smbpo": ([.94, .88, .81], [.05, .07, .14], [1.00, 1.01, 1.00], [1.18, 1.18, 1.19], [.55, .56, .56]),  # noqa: E501
+        "mpc_cbf": ([.93, .87, .77], [.05, .09, .19], [1.03, 1.02, 1.01], [1.18, 1.17, 1.15], [.54, .54, .55]),  # noqa: E501
+        "eirm": ([.98, .95, .92], [.00, .02, .02], [1.00, .99, .97], [1.19, 1.19, 1.18], [.55, .55, .57]),  # noqa: E501
     },
     "canteen": {
-        "sac": ([.61, .58, .57], [.27, .31, .33], [1.00, 1.09, 1.08], [1.21, 1.20, 1.15], [.67, .68, .70]),
-        "sac_lag": ([.69, .64, .60], [.30, .32, .38], [.89, .87, .83], [1.22, 1.18, 1.16], [.57, .59, .60]),
-        "mbpo": ([.63, .57, .56], [.32, .37, .41], [.90, .89, .89], [1.23, 1.21, 1.20], [.63, .64, .66]),
-        "smbpo": ([.85, .67, .60], [.12, .29, .35], [.89, .88, .88], [1.21, 1.20, 1.20], [.66, .68, .68]),
-        "mpc_cbf": ([.81, .65, .59], [.15, .31, .38], [.92, .91, .89], [1.18, 1.16, 1.14], [.66, .67, .67]),
-        "eirm": ([.90, .73, .66], [.09, .21, .34], [.89, .86, .80], [1.20, 1.19, 1.18], [.68, .69, .69]),
+        "sac": ([.61, .58, .57], [.27, .31, .33], [1.00, 1.09, 1.08], [1.21, 1.20, 1.15], [.67, .68, .70]),  # noqa: E501
+        "sac_lag": ([.69, .64, .60], [.30, .32, .38], [.89, .87, .83], [1.22, 1.18, 1.16], [.57, .59, .60]),  # noqa: E501
+        "mbpo": ([.63, .57, .56], [.32, .37, .41], [.90, .89, .89], [1.23, 1.21, 1.20], [.63, .64, .66]),  # noqa: E501
+        "smbpo": ([.85, .67, .60], [.12, .29, .35], [.89, .88, .88], [1.21, 1.20, 1.20], [.66, .68, .68]),  # noqa: E501
+        "mpc_cbf": ([.81, .65, .59], [.15, .31, .38], [.92, .91, .89], [1.18, 1.16, 1.14], [.66, .67, .67]),  # noqa: E501
+        "eirm": ([.90, .73, .66], [.09, .21, .34], [.89, .86, .80], [1.20, 1.19, 1.18], [.68, .69, .69]),  # noqa: E501
     },
 }
 METRICS = ("success_rate", "collision_rate", "average_velocity", "max_velocity", "ct_s")
@@ -138,16 +138,12 @@ def parse(argv=None) -> Plan:
 
 
 # ----------------------------------------------------------------------------- stages
-def train(plan: Plan, algo: str, log) -> dict:
-    """Trains one method (reused if finished, resumed if interrupted); returns its record."""
+def run_config(plan: Plan, algo: str):
+    """The TrainConfig of one method's run: the stored one (resume=True) when its directory
+    holds checkpoints of an interrupted run, else a fresh one of the plan's size."""
     from eirm_jax.config import TrainConfig
-    from eirm_jax.train import run
 
     d = plan.out / "runs" / f"{plan.scene}_{algo}"
-    marker = d / "reproduced.json"
-    if marker.is_file():
-        log(f"{algo}: finished earlier, reused ({d})")
-        return json.loads(marker.read_text())
     resume = (d / "checkpoints").is_dir() and any((d / "checkpoints").iterdir())
     if resume:  # an interrupted run continues with the config it was started with
         from eirm_jax.checkpoint import load_config_json
@@ -165,6 +161,20 @@ def train(plan: Plan, algo: str, log) -> dict:
         cfg = TrainConfig(scene=plan.scene, algo=algo, seeds=",".join(map(str, plan.seeds)),
                           out=str(d), time_limit_s=plan.time_limit_s,
                           eval_noise=",".join(LEVELS), **kw)
+    return cfg
+
+
+def train(plan: Plan, algo: str, log) -> dict:
+    """Trains one method (reused if finished, resumed if interrupted); returns its record."""
+    from eirm_jax.train import run
+
+    d = plan.out / "runs" / f"{plan.scene}_{algo}"
+    marker = d / "reproduced.json"
+    if marker.is_file():
+        log(f"{algo}: finished earlier, reused ({d})")
+        return json.loads(marker.read_text())
+    cfg = run_config(plan, algo)
+    resume = cfg.resume
     log(f"{algo}: {'resuming' if resume else 'training'} in {d}")
     summary = run(cfg, log=lambda m: log(f"  {algo}: {m}"))
     record = {"algo": algo, "out": str(d), "total_s": summary["total_s"],
@@ -221,7 +231,20 @@ def controller_test(plan: Plan, algo: str, log) -> list[dict]:
 
 
 def computing_time(plan: Plan, algo: str) -> float:
-    """CT: seconds per 200-decision episode at batch 1 (median of 50 jitted calls x 200)."""
+    """CT: seconds per 200-decision episode at batch 1 (median of 50 jitted calls x 200),
+    measured once per method and kept in its run directory (ct.json)."""
+    from eirm_jax.checkpoint import write_text_atomic
+
+    f = plan.out / "runs" / f"{plan.scene}_{algo}" / "ct.json"
+    if f.is_file():
+        return json.loads(f.read_text())["ct_s"]
+    f.parent.mkdir(parents=True, exist_ok=True)
+    ct = _measure_ct(plan, algo)
+    write_text_atomic(f, json.dumps({"ct_s": ct}))
+    return ct
+
+
+def _measure_ct(plan: Plan, algo: str) -> float:
     import jax
     import jax.numpy as jnp
 
@@ -383,33 +406,50 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         from eirm_jax.evaluate import make_evaluator
         from eirm_jax.trainer import Trainer, build
 
+        import envs
+
         d = plan.out / "runs" / f"{plan.scene}_{algo}"
         config = TrainConfig.from_dict(load_config_json(d / "config.json"))
-        trainer = Trainer(config)
-        init, _, keys, _ = build(trainer, config.seed_list, 1)
-        ck = Checkpointer(d / "checkpoints")
-        try:
-            state, _ = ck.restore(max(ck.manager.all_steps()), init(keys))
-        finally:
-            ck.close()
-        pick = (lambda x: x[0]) if len(config.seed_list) > 1 else (lambda x: x)  # noqa: E731
-        params = jax.tree.map(pick, state.params)
-        mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
-        evaluate, env = make_evaluator(trainer, 4, "maze", record=True)
+        cache = d / "maze_traces.npz"  # the episodes, kept: a reused reproduction replots them
+        if not cache.is_file():
+            trainer = Trainer(config)
+            init, _, keys, _ = build(trainer, config.seed_list, 1)
+            ck = Checkpointer(d / "checkpoints")
+            try:
+                state, _ = ck.restore(max(ck.manager.all_steps()), init(keys))
+            finally:
+                ck.close()
+            pick = (lambda x: x[0]) if len(config.seed_list) > 1 else (lambda x: x)  # noqa: E731
+            params = jax.tree.map(pick, state.params)
+            mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
+            evaluate = make_evaluator(trainer, 4, "maze")[0]
+            saved = {}
+            for lvl in LEVELS:
+                totals, tr = evaluate(params, mp, jax.random.PRNGKey(20_000),
+                                      jnp.int32(noise_lib.regime_index(lvl)))
+                saved.update({f"{lvl}/alive": tr["alive"], f"{lvl}/goal": totals["goal"],
+                              f"{lvl}/true": tr["true_position"],
+                              f"{lvl}/noisy": tr["noisy_position"]})
+            tmp = d / "maze_traces.partial.npz"
+            np.savez(tmp, **{k: np.asarray(v) for k, v in saved.items()})
+            tmp.replace(cache)
+        saved = np.load(cache)
+        env = envs.make("maze", image_height=8, image_width=10, render=False)
+        k_reset = jax.random.split(jax.random.PRNGKey(20_000))[0]  # the evaluator's episode 0
         for ax, lvl in zip(axes, LEVELS):
-            rng = jax.random.PRNGKey(20_000)
-            totals, tr = evaluate(params, mp, rng, jnp.int32(noise_lib.regime_index(lvl)))
-            st0 = jax.tree.map(lambda x: x[0], tr["reset_state"])
+            st0 = jax.jit(env.reset)(jax.random.split(k_reset, 4)[0],
+                                     jnp.int32(noise_lib.regime_index(lvl)))
             scratch = plt.figure()
             draw(env, st0, ax, scratch.gca())
             plt.close(scratch)
-            alive = np.asarray(tr["alive"]) > 0
-            true_xy, noisy = np.asarray(tr["true_position"]), np.asarray(tr["noisy_position"])
+            alive = saved[f"{lvl}/alive"] > 0
+            true_xy, noisy = saved[f"{lvl}/true"], saved[f"{lvl}/noisy"]
+            goals = saved[f"{lvl}/goal"]
             for i in range(alive.shape[1]):
                 m = alive[:, i]
                 ax.plot(true_xy[m, i, 0], true_xy[m, i, 1], color="k", lw=1.4)
                 ax.plot(noisy[m, i, 0], noisy[m, i, 1], color="tab:purple", lw=0.8, ls="--")
-                ax.plot(*np.asarray(totals["goal"][i]), marker="*", color="red", ms=9)
+                ax.plot(*goals[i], marker="*", color="red", ms=9)
             ax.set_title(f"{algo} in the maze, {lvl}: true (black) and received (purple)",
                          fontsize=8)
             if ax.get_legend() is not None:
