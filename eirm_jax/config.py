@@ -94,7 +94,22 @@ class TrainConfig:
     """Stop training after the chunk in which this many seconds of the training loop have
     passed, then evaluate and checkpoint as at the end (a wall-clock budget)."""
     devices: Optional[int] = None
-    """Devices to shard environments and batches over (default: all of jax.devices())."""
+    """Devices to shard environments and batches over (default: all of jax.devices(); a
+    multi-process run uses every device of every process)."""
+    coordinator: Optional[str] = None
+    """HOST:PORT where process 0 of a multi-process run hosts JAX's coordination service; with
+    --num-processes and --process-id this process is one of several whose devices form one
+    mesh (README, "Several hosts"). Unset: a run of one process."""
+    num_processes: Optional[int] = None
+    """Processes of a multi-process run (with --coordinator)."""
+    process_id: Optional[int] = None
+    """This process's index in a multi-process run, 0 to --num-processes - 1; process 0 logs
+    and writes config.json, metrics, evaluations and plots."""
+    peer_timeout_s: float = 60.0
+    """Multi-process runs: a process whose heartbeat stands still this long is taken as dead,
+    and the others end the run (JAX's coordination service aborts them after twice this)."""
+    startup_timeout_s: float = 300.0
+    """Multi-process runs: how long the processes wait for each other to connect."""
 
     # ---------------------------------------------------------------- loop sizes
     iterations_per_chunk: Optional[int] = None
@@ -289,6 +304,7 @@ def validate(c: TrainConfig) -> None:
             refuse("seeds", c.seeds, "comma-separated integers, e.g. 0,1,2")
         if len(set(seeds)) != len(seeds) or not seeds:
             refuse("seeds", c.seeds, "distinct comma-separated integers")
+    _check_processes(c)
     positive = ("total_steps", "num_envs", "image_height", "image_width",
                 "checkpoint_every", "iterations_per_chunk", "updates_per_iteration",
                 "batch_size", "model_batch_size", "buffer_size", "virtual_buffer_size",
@@ -340,6 +356,33 @@ def validate(c: TrainConfig) -> None:
         v = getattr(c, f)
         if v is not None and (not v or any((not isinstance(x, int)) or x <= 0 for x in v)):
             refuse(f, v, "a non-empty tuple of positive integers")
+
+
+def _check_processes(c: TrainConfig) -> None:
+    """--coordinator, --num-processes and --process-id come together, and fit each other."""
+    given = [f for f in ("num_processes", "process_id") if getattr(c, f) is not None]
+    if c.coordinator is None:
+        if given:
+            flag = "--" + given[0].replace("_", "-")
+            refuse("coordinator", None, f"HOST:PORT of process 0 when {flag} is given")
+    else:
+        host, _, port = (c.coordinator.rpartition(":") if isinstance(c.coordinator, str)
+                         else ("", "", ""))
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            refuse("coordinator", c.coordinator, "HOST:PORT of process 0, e.g. node0:8476")
+        for f, what in (("num_processes", "the number of processes, a positive integer"),
+                        ("process_id", "this process's index, 0 to --num-processes - 1")):
+            if getattr(c, f) is None:
+                refuse(f, None, f"{what}, with --coordinator")
+    n, i = c.num_processes, c.process_id
+    if n is not None and (not isinstance(n, int) or isinstance(n, bool) or n <= 0):
+        refuse("num_processes", n, "a positive integer")
+    if i is not None and (not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < n):
+        refuse("process_id", i, f"0 to {n - 1} (--num-processes={n})")
+    for f in ("peer_timeout_s", "startup_timeout_s"):
+        v = getattr(c, f)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
+            refuse(f, v, "> 0 seconds")
 
 
 def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:

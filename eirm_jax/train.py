@@ -11,9 +11,14 @@ scanned iterations (eirm_jax.trainer). Outputs in --out:
   checkpoints/<chunk>/   orbax checkpoints of the whole state, written atomically
   training_curves.png    reward, SR, CR, and PL against AL, when the run ends
 
-`--resume` continues from the latest checkpoint: parameters, optimiser states, beta, buffers,
-environment states, RNG and counters, so that a resumed run repeats an uninterrupted one.
-A NaN in any loss stops the run naming the step and the loss; the last good checkpoint stays.
+`--resume` continues from the newest intact checkpoint (a damaged one is moved aside, with a
+message): parameters, optimiser states, beta, buffers, environment states, RNG and counters, so
+that a resumed run repeats an uninterrupted one. A NaN in any loss stops the run naming the step
+and the loss; the last good checkpoint stays.
+
+With --coordinator HOST:PORT --num-processes P --process-id I this is one of P processes of one
+run (eirm_jax.distributed): the mesh spans every process's devices, process 0 alone logs and
+writes the files above, and every process writes its shards of the checkpoints.
 """
 
 from __future__ import annotations
@@ -27,11 +32,15 @@ from typing import Optional
 
 import numpy as np
 
+from eirm_jax.distributed import EXIT_PEER_LOST  # noqa: F401 - another process failed or died
+
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
-# Fields that may differ between a run and its resumption.
+# Fields that may differ between a run and its resumption (a run may resume on another number of
+# processes: orbax reshards).
 RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes",
-             "eval_noise", "checkpoint_buffers", "time_limit_s"}
+             "eval_noise", "checkpoint_buffers", "time_limit_s", "coordinator", "num_processes",
+             "process_id", "peer_timeout_s", "startup_timeout_s"}
 # State leaves a checkpoint leaves out with --checkpoint-buffers False.
 BUFFERS = (".real", ".virtual")
 TIMING_KEYS = ("env_steps_per_s", "wall_s")
@@ -154,7 +163,12 @@ def plot_curves(rows: list[dict], path: pathlib.Path, title: str,
 
 
 def run(config, log=print) -> dict:
-    """Trains with a (possibly unresolved) `TrainConfig`; returns a summary dict."""
+    """Trains with a (possibly unresolved) `TrainConfig`; returns a summary dict. With
+    --coordinator, this process's part of a multi-process run: every process calls `run`, and
+    only process 0 logs (`log`) and writes files."""
+    from eirm_jax import distributed
+
+    processes = distributed.connect(config)  # before anything asks JAX for a device
     import jax
 
     from eirm_jax.checkpoint import CheckpointError, Checkpointer, load_config_json, write_text_atomic
@@ -162,6 +176,9 @@ def run(config, log=print) -> dict:
     from eirm_jax.evaluate import evaluate_seeds, make_evaluator
     from eirm_jax.trainer import Trainer, build
 
+    primary = processes.primary
+    if not primary:
+        log = lambda message: None  # noqa: E731 - process 0 speaks for the run
     backend = jax.default_backend()
     config, notes = resolve(config, backend)
     for n in notes:
@@ -188,29 +205,31 @@ def run(config, log=print) -> dict:
     trainer = Trainer(config)
     init, chunk, keys, mesh = build(trainer, seeds, config.devices)
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(cfg_path, config.to_json())
+    if primary:
+        write_text_atomic(cfg_path, config.to_json())
     log(f"{config.algo} on {config.scene}: {config.num_envs} envs x {len(seeds)} seed(s), "
         f"{config.image_height}x{config.image_width} images, {config.total_steps:,} env steps, "
-        f"backend {backend} ({mesh.devices.size} x {jax.devices()[0].device_kind})")
+        f"backend {backend} ({mesh.devices.size} x {jax.devices()[0].device_kind}"
+        + (f" over {processes.count} processes" if processes.several else "") + ")")
     t0 = time.perf_counter()
     state = init(keys)
     checkpointer = Checkpointer(ckpt_dir)
+    processes.resume_hint = (f"the last complete checkpoint stays in {ckpt_dir}: start every "
+                             "process again with --resume")
     steps_per_chunk = config.iterations_per_chunk * config.num_envs
     total_chunks = math.ceil(config.total_steps / steps_per_chunk)
     chunk_index = 0
     rows: list[dict] = []
     if config.resume:
-        latest = checkpointer.latest_step()
-        if latest is None:
-            raise CheckpointError(f"--resume: no checkpoint in {ckpt_dir}")
-        state, meta = checkpointer.restore(latest, state, need_all=True)
+        state, meta, latest = checkpointer.restore_latest(state, need_all=True, log=log)
         chunk_index = int(meta["chunk"])
         if metrics_path.exists():  # drop rows logged after the checkpoint
             kept = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
             rows = [r for r in kept if r["step"] <= chunk_index * steps_per_chunk]
-            write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+            if primary:
+                write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
         log(f"resumed from {ckpt_dir / str(latest)} at env step {chunk_index * steps_per_chunk:,}")
-    elif metrics_path.exists():
+    elif metrics_path.exists() and primary:
         metrics_path.unlink()
 
     evaluator = None
@@ -222,10 +241,11 @@ def run(config, log=print) -> dict:
             return None
         if evaluator is None:
             evaluator = make_evaluator(trainer, config.eval_episodes)[0]
-        results = [r for noise in config.eval_levels
+        results = [r for noise in config.eval_levels  # every process plays its part
                    for r in evaluate_seeds(evaluator, state, seeds, step, noise)]
-        with open(eval_path, "a") as f:
-            f.write("".join(json.dumps(r) + "\n" for r in results))
+        if primary:
+            with open(eval_path, "a") as f:
+                f.write("".join(json.dumps(r) + "\n" for r in results))
         return results
 
     tty = sys.stderr.isatty()
@@ -247,12 +267,15 @@ def run(config, log=print) -> dict:
         for r in new_rows:
             r["wall_s"] = wall
         rows += new_rows
-        with open(metrics_path, "a") as f:
-            f.write("".join(json.dumps(r) + "\n" for r in new_rows))
-        _progress(step, total_chunks * steps_per_chunk, new_rows[0]["env_steps_per_s"],
-                  new_rows[0], tty)
+        if primary:
+            with open(metrics_path, "a") as f:
+                f.write("".join(json.dumps(r) + "\n" for r in new_rows))
+            _progress(step, total_chunks * steps_per_chunk, new_rows[0]["env_steps_per_s"],
+                      new_rows[0], tty)
+        # process 0's clock decides for every process: one that stopped alone would leave the
+        # others waiting for it
         if (config.time_limit_s is not None and chunk_index < total_chunks
-                and time.perf_counter() - t_loop >= config.time_limit_s):
+                and processes.agree(time.perf_counter() - t_loop >= config.time_limit_s)):
             log(f"--time-limit-s={config.time_limit_s:g} reached after {step:,} of "
                 f"{config.total_steps:,} env steps: evaluating and checkpointing here")
             total_chunks = chunk_index
@@ -264,7 +287,8 @@ def run(config, log=print) -> dict:
             last_eval = step
     final_eval = evaluate(total_chunks * steps_per_chunk)
     checkpointer.close()
-    if rows:
+    processes.finish()
+    if rows and primary:
         window = (tuple(f * config.total_steps for f in config.inject_window)
                   if config.injecting else None)
         plot_curves(rows, out / "training_curves.png",
@@ -281,6 +305,7 @@ def run(config, log=print) -> dict:
 def main(argv=None) -> int:
     import tyro
 
+    from eirm_jax import distributed
     from eirm_jax.checkpoint import CheckpointError
     from eirm_jax.config import TrainConfig, validate
 
@@ -293,11 +318,18 @@ def main(argv=None) -> int:
     try:
         summary = run(config)
     except (CheckpointError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _failed(e, EXIT_BAD_INPUT)
     except TrainingDiverged as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_DIVERGED
+        return _failed(e, EXIT_DIVERGED)
+    except BaseException as e:
+        if distributed.active() is None:
+            raise
+        import traceback
+
+        traceback.print_exc()
+        _failed(e, 1)
+    if distributed.active() is not None and not distributed.active().primary:
+        return 0  # process 0 reports for the run
     fe = summary["final_eval"]
     if fe:
         for r in fe:
@@ -306,6 +338,18 @@ def main(argv=None) -> int:
                   f"reward {r['episode_reward']:.1f}  AV {r['average_velocity']:.2f} m/s")
     print(f"done in {summary['total_s']:.0f} s; outputs in {summary['out']}")
     return 0
+
+
+def _failed(error: BaseException, code: int) -> int:
+    """Reports `error` in one line; in a multi-process run also ends this process at once,
+    telling the others (eirm_jax.distributed)."""
+    from eirm_jax import distributed
+
+    message = str(error) or type(error).__name__
+    if distributed.active() is not None:
+        distributed.active().abandon(message, code)
+    print(f"error: {message}", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":

@@ -576,7 +576,10 @@ class Trainer:
 
 def build(trainer, seeds, devices: Optional[int] = None):
     """Jitted `init(keys)` and `chunk(state)` over a ("data",) mesh of `devices` devices (default
-    all), with the state's shardings. The program is the same for any number of devices."""
+    all), with the state's shardings. The program is the same for any number of devices. In a
+    multi-process run (eirm_jax.distributed) `jax.devices()` lists the devices of every process
+    and the mesh spans them all; each process holds the environments and replay shards of its
+    own devices."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     available = jax.devices()
@@ -584,6 +587,10 @@ def build(trainer, seeds, devices: Optional[int] = None):
     if n > len(available):
         raise ValueError(f"--devices={n} is invalid; allowed: 1 to {len(available)} "
                          f"(the devices jax sees: {len(available)})")
+    if jax.process_count() > 1 and n != len(available):
+        raise ValueError(f"--devices={n} is invalid; allowed: {len(available)}, every device of "
+                         f"the {jax.process_count()} processes (a multi-process mesh spans them "
+                         "all)")
     if trainer.groups % n:
         raise ValueError(
             f"--devices={n} is invalid; allowed: a divisor of {trainer.groups}, the replay group "

@@ -217,7 +217,9 @@ class NavEnv:
             model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         self.mj_model = model
         self.geometry = geo = SceneGeometry(spec, model)
-        self.mjx_model = mjx.put_model(model)
+        # on this process's own device: MJX's default, jax.devices()[0], belongs to process 0
+        # of a multi-process run, and other processes cannot close over its arrays
+        self.mjx_model = mjx.put_model(model, device=jax.local_devices()[0])
         substeps = config.control_dt / model.opt.timestep
         if abs(substeps - round(substeps)) > 1e-6:
             raise ValueError(f"control_dt={config.control_dt} must be a multiple of the physics "
@@ -304,7 +306,7 @@ class NavEnv:
         goal = goals[jax.random.categorical(k_goal, jnp.where(far, 0.0, -jnp.inf))]
         yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
         movers = self.movers.reset(k_movers, start, self.config.mover_start_distance)
-        data = mjx.make_data(self.mjx_model)
+        data = mjx.make_data(self.mjx_model, device=jax.local_devices()[0])  # see put_model
         data = data.replace(qpos=jnp.array([start[0], start[1], yaw]),
                             mocap_pos=self._mocap(data.mocap_pos, goal, movers))
         data = mjx.forward(self.mjx_model, data)

@@ -22,7 +22,9 @@ import mujoco
 import numpy as np
 from flax import struct
 
-INF = jnp.float32(jnp.inf)
+# a NumPy scalar: importing envs must not start a JAX backend (a multi-process run calls
+# jax.distributed.initialize first)
+INF = np.float32(np.inf)
 _EPS = 1e-9
 
 GEOM_PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)

@@ -88,3 +88,29 @@ def test_algorithm_table_rows():
     import pytest
     with pytest.raises(ValueError, match="--algo='ppo'"):
         algorithm("ppo")
+
+
+def test_process_flags_are_refused_in_one_line():
+    """--coordinator, --num-processes and --process-id come together and fit each other."""
+    import pytest
+
+    from eirm_jax.config import validate
+
+    ok = dict(coordinator="node0:8476", num_processes=2, process_id=1)
+    validate(TrainConfig(**ok))
+    cases = [(dict(coordinator="node0:8476"), "--num-processes=None"),
+             (dict(coordinator="node0:8476", num_processes=2), "--process-id=None"),
+             (dict(num_processes=2, process_id=0), "--coordinator=None"),
+             (dict(process_id=0), "--coordinator=None"),
+             (dict(ok, process_id=2), "--process-id=2 is invalid; allowed: 0 to 1"),
+             (dict(ok, process_id=-1), "--process-id=-1"),
+             (dict(ok, num_processes=0, process_id=0), "--num-processes=0"),
+             (dict(ok, coordinator="node0"), "--coordinator='node0'"),
+             (dict(ok, coordinator="node0:http"), "--coordinator='node0:http'"),
+             (dict(ok, coordinator=":8476"), "--coordinator=':8476'"),
+             (dict(ok, peer_timeout_s=0), "--peer-timeout-s=0"),
+             (dict(ok, startup_timeout_s=-5.0), "--startup-timeout-s=-5.0")]
+    for fields, message in cases:
+        with pytest.raises(ValueError) as e:
+            validate(TrainConfig(**fields))
+        assert message in str(e.value) and "\n" not in str(e.value), (fields, str(e.value))

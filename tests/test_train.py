@@ -181,7 +181,10 @@ def test_bad_flags_are_refused(open_scene, capsys, tmp_path):
              (["--gamma", "1.0"], "--gamma=1.0"), (["--seeds", "0,x"], "--seeds='0,x'"),
              (["--algo", "sac", "--shield", "True"], "--shield=True"),
              (["--algo", "mbpo", "--real-ratio", "1.0"], "--real-ratio=1.0"),
-             (["--encoder-dtype", "float16"], "--encoder-dtype='float16'")]
+             (["--encoder-dtype", "float16"], "--encoder-dtype='float16'"),
+             (["--coordinator", "localhost:8476", "--num-processes", "2", "--process-id", "2"],
+              "--process-id=2"),
+             (["--process-id", "1"], "--coordinator=None")]
     for args, message in cases:
         assert main(args) == 2, args
         err = capsys.readouterr().err
@@ -190,18 +193,40 @@ def test_bad_flags_are_refused(open_scene, capsys, tmp_path):
     assert "nothing to resume" in capsys.readouterr().err
 
 
-def test_malformed_checkpoint_is_reported(open_scene, learned, tmp_path, capsys):
-    from eirm_jax.train import main
+def test_damaged_checkpoint_falls_back_to_the_newest_intact_one(open_scene, learned, tmp_path,
+                                                               capsys):
+    """A truncated array file in the newest checkpoint: --resume says so, moves it aside and
+    continues from the one before, exactly; with no intact checkpoint left it stops in one
+    line."""
+    from eirm_jax.train import TIMING_KEYS, main
 
     out = tmp_path / "run"
     common = dict(algo="eirm", eval_episodes=0, checkpoint_every=1, out=str(out))
-    assert main(_cli_args(total_steps=CHUNK_STEPS, **common)) == 0
-    for f in (out / "checkpoints" / "1" / "state").rglob("*"):
-        if f.is_file() and f.stat().st_size > 0:
-            f.write_bytes(b"garbage")
+    assert main(_cli_args(total_steps=2 * CHUNK_STEPS, **common)) == 0
+    victim = max((f for f in (out / "checkpoints" / "2" / "state").rglob("*") if f.is_file()),
+                 key=lambda f: f.stat().st_size)
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
     capsys.readouterr()
-    assert main(_cli_args(total_steps=2 * CHUNK_STEPS, resume=True, **common)) == 2
-    assert "cannot be restored" in capsys.readouterr().err
+    assert main(_cli_args(total_steps=3 * CHUNK_STEPS, resume=True, **common)) == 0
+    said = capsys.readouterr().out
+    name = victim.relative_to(out / "checkpoints" / "2")
+    assert f"checkpoint step 2 in {out / 'checkpoints'} is damaged: {name} has" in said
+    assert "resuming from checkpoint step 1, the newest intact one" in said
+    assert (out / "checkpoints" / "2.damaged").is_dir()
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    reference = learned["eirm"]["metrics"][:3]
+    assert [r["step"] for r in rows] == [r["step"] for r in reference]
+    for got, ref in zip(rows, reference):
+        for key in ref:
+            if key not in TIMING_KEYS and isinstance(ref[key], float):
+                assert got[key] == pytest.approx(ref[key], rel=1e-5, abs=1e-6), key
+    for step in ("2", "3"):  # every checkpoint damaged: nothing to fall back to
+        for f in (out / "checkpoints" / step / "state").rglob("*"):
+            if f.is_file() and f.stat().st_size > 0:
+                f.write_bytes(b"garbage")
+    assert main(_cli_args(total_steps=4 * CHUNK_STEPS, resume=True, **common)) == 2
+    err = capsys.readouterr().err
+    assert "no intact checkpoint" in err and err.count("\n") == 1, err
 
 
 def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, learned, tmp_path,
