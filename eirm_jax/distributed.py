@@ -49,6 +49,8 @@ class Processes:
     """Said with every message that ends the run (where the last good checkpoint is)."""
     runs: int = 0
     """Runs started in these processes so far (a resumption may follow a run in the same ones)."""
+    wait_s: float = 300.0
+    """How long `wait_for_all` waits (--startup-timeout-s)."""
     _watchdog: Optional["_Watchdog"] = None
 
     @property
@@ -69,6 +71,14 @@ class Processes:
 
         return int(multihost_utils.broadcast_one_to_all(np.int64(value)))
 
+    def wait_for_all(self, name: str) -> None:
+        """Waits until every process got here (a barrier of the coordination service, which
+        waits up to `wait_s`). Gloo gives a process 30 s to join another's first collective
+        (later ones wait as long as it takes), less than one process may take longer than
+        another to compile."""
+        if self.several:
+            _client().wait_at_barrier(f"{_KEYS}{name}/{self.runs}", int(1000 * self.wait_s))
+
     def finish(self) -> None:
         """Tells the others this process ended normally (its heartbeats stop on purpose)."""
         if self._watchdog is not None:
@@ -83,11 +93,12 @@ class Processes:
         sys.stderr.write(f"error: process {self.index} of {self.count}: {message}\n")
         sys.stderr.flush()
         sys.stdout.flush()
-        try:
-            _client().key_value_set(f"{_KEYS}failed/{self.index}", message.splitlines()[0][:500],
-                                    allow_overwrite=True)
-        except Exception:  # the service may be gone already; the others find out from JAX
-            pass
+        if _ACTIVE is self:  # connected
+            try:
+                _client().key_value_set(f"{_KEYS}failed/{self.index}",
+                                        message.splitlines()[0][:500], allow_overwrite=True)
+            except Exception:  # noqa: BLE001 - the service may be gone; JAX tells the others
+                pass
         os._exit(code)
 
 
@@ -114,7 +125,7 @@ def connect(config) -> Processes:
         except Exception:  # noqa: BLE001 - never posted
             pass
     me.runs += 1
-    me.resume_hint = ""
+    me.resume_hint, me.wait_s = "", config.startup_timeout_s
     me._watchdog = _Watchdog(me, config.peer_timeout_s)
     me._watchdog.start()
     _same_flags(me, config)

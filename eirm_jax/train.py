@@ -212,6 +212,17 @@ def run(config, log=print) -> dict:
         f"backend {backend} ({mesh.devices.size} x {jax.devices()[0].device_kind}"
         + (f" over {processes.count} processes" if processes.several else "") + ")")
     t0 = time.perf_counter()
+    if processes.several:
+        # Every process compiles at its own pace (a process that finds the program in the
+        # persistent cache is much faster), init already holds collectives, and gloo gives a
+        # process 30 s to join another's first collective: compile both programs ahead, at once
+        # (XLA compiles without the GIL), and meet at a barrier before running anything.
+        from concurrent.futures import ThreadPoolExecutor
+
+        lowered = (init.lower(keys), chunk.lower(jax.eval_shape(init, keys)))
+        with ThreadPoolExecutor(2) as pool:
+            init, chunk = pool.map(lambda program: program.compile(), lowered)
+        processes.wait_for_all("compiled")
     state = init(keys)
     checkpointer = Checkpointer(ckpt_dir)
     processes.resume_hint = (f"the last complete checkpoint stays in {ckpt_dir}: start every "
