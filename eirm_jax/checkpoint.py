@@ -16,12 +16,12 @@ checkpoint restores everything else (an evaluation needs only the parameters) an
 Damage. Long runs on shared machines get cut off, and files get truncated or lost afterwards
 (a full disk, a copy that stopped). Once a checkpoint is complete, process 0 writes FILES into
 its directory: every file of the checkpoint and its size. `restore` first checks that every
-file is there with its size (and that FILES is: a checkpoint without it was cut off before it
-was complete) and refuses a damaged one with a one-line `DamagedCheckpoint` naming the step and
-the file; `restore_latest`, the resumption, then moves it aside (to `<step>.damaged`) and falls
-back to the newest intact one, saying so. The check reads sizes only: contents changed in
-place are found by orbax's own reads (the zstd checksums of its chunks) and refused as
-unreadable.
+file is there with its size (a checkpoint without FILES, written before there was one, must
+still have its METADATA files) and refuses a damaged one with a one-line `DamagedCheckpoint`
+naming the step and the file; `restore_latest`, the resumption, then moves it aside (to
+`<step>.damaged`) and falls back to the newest intact one, saying so. The check reads sizes
+only: contents changed in place are found by orbax's own reads (the zstd checksums of its
+chunks) and refused as unreadable.
 
 Several processes (eirm_jax.distributed): every process calls `save` and `restore` (orbax writes
 and reads each process's own shards, into one directory every process can reach); each array is
@@ -42,6 +42,7 @@ import orbax.checkpoint as ocp
 
 
 FILES = "files.json"  # written last: every file of a complete checkpoint and its size
+METADATA = ("_CHECKPOINT_METADATA", "meta/metadata", "state/_METADATA")  # orbax's and the run's
 
 
 class CheckpointError(RuntimeError):
@@ -95,8 +96,9 @@ class Checkpointer:
         try:
             files = json.loads((d / FILES).read_text())["files"]
         except FileNotFoundError:
-            raise DamagedCheckpoint(f"{where}: it has no {FILES} (it was cut off before it was "
-                                    "complete, or written before checkpoints had one)") from None
+            # written before checkpoints had a record (or cut off just before it): the metadata
+            # must be there, and orbax's reads check the rest
+            files = {name: None for name in METADATA}
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise DamagedCheckpoint(f"{where}: its {FILES} is unreadable "
                                     f"({type(e).__name__})") from None
@@ -104,7 +106,7 @@ class Checkpointer:
             f = d / name
             if not f.is_file():
                 raise DamagedCheckpoint(f"{where}: {name} is missing")
-            if f.stat().st_size != size:
+            if size is not None and f.stat().st_size != size:
                 raise DamagedCheckpoint(f"{where}: {name} has {f.stat().st_size} of the "
                                         f"{size} bytes written")
 

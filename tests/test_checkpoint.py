@@ -43,7 +43,9 @@ DAMAGE = {
     "no orbax metadata": (lambda d: (d / "_CHECKPOINT_METADATA").unlink(), "_CHECKPOINT_METADATA"),
     "no array metadata": (lambda d: (d / "state" / "_METADATA").unlink(), "_METADATA is missing"),
     "no run metadata": (lambda d: shutil.rmtree(d / "meta"), "meta/"),
-    "no file record": (lambda d: (d / FILES).unlink(), f"has no {FILES}"),
+    # without the file record (a checkpoint of before), the metadata is still required
+    "no record, no metadata": (lambda d: [(d / FILES).unlink(), shutil.rmtree(d / "meta")],
+                               "meta/metadata is missing"),
 }
 
 
@@ -86,9 +88,12 @@ def test_damaged_checkpoint_is_refused_and_resume_falls_back(written, tmp_path, 
     ck.close()
 
 
-def test_intact_checkpoint_restores_without_a_message(written):
+def test_intact_checkpoint_restores_without_a_message(written, tmp_path):
+    root = tmp_path / "checkpoints"
+    shutil.copytree(written, root)
+    (root / "2" / FILES).unlink()  # as written before checkpoints had a record: still restored
     logged = []
-    state, meta, step = Checkpointer(written).restore_latest(_state(0.0), log=logged.append)
+    state, meta, step = Checkpointer(root).restore_latest(_state(0.0), log=logged.append)
     assert (step, logged) == (2, [])
     assert np.array_equal(state["buffer"]["frames"], np.full((40, 50), 2))
 
