@@ -208,7 +208,7 @@ class Checkpointer:
             from jax.experimental import multihost_utils
 
             chosen, damaged = (int(v) for v in multihost_utils.broadcast_one_to_all(
-                np.array([chosen, damaged], np.int64)))
+                np.array([chosen, damaged], np.int32)))
             multihost_utils.sync_global_devices("eirm_jax: checkpoints judged")
         if damaged:
             self.manager.reload()  # the steps moved aside leave its list

@@ -69,13 +69,13 @@ class Processes:
         import numpy as np
         from jax.experimental import multihost_utils
 
-        return int(multihost_utils.broadcast_one_to_all(np.int64(value)))
+        return int(multihost_utils.broadcast_one_to_all(np.int32(value)))
 
     def wait_for_all(self, name: str) -> None:
         """Waits until every process got here (a barrier of the coordination service, which
-        waits up to `wait_s`). Gloo gives a process 30 s to join another's first collective
-        (later ones wait as long as it takes), less than one process may take longer than
-        another to compile."""
+        waits up to `wait_s`). At their first collective gloo waits only 30 s for the other
+        processes (later ones wait as long as it takes), and one process may well compile for
+        that much longer than another."""
         if self.several:
             _client().wait_at_barrier(f"{_KEYS}{name}/{self.runs}", int(1000 * self.wait_s))
 
