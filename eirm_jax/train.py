@@ -36,14 +36,14 @@ from eirm_jax.distributed import EXIT_PEER_LOST  # noqa: F401 - another process 
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
-# Fields that may differ between a run and its resumption (a run may resume on another number of
-# processes: orbax reshards).
+# Fields that may differ between a run and its resumption.
 RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes",
-             "eval_noise", "checkpoint_buffers", "time_limit_s", "coordinator", "num_processes",
-             "process_id", "peer_timeout_s", "startup_timeout_s"}
+             "eval_noise", "checkpoint_buffers", "time_limit_s"}
 # State leaves a checkpoint leaves out with --checkpoint-buffers False.
 BUFFERS = (".real", ".virtual")
 TIMING_KEYS = ("env_steps_per_s", "wall_s")
+# A multi-process run's launch flags may differ too (orbax reshards onto another process count).
+RESUMABLE |= {"coordinator", "num_processes", "process_id", "peer_timeout_s", "startup_timeout_s"}
 
 
 class TrainingDiverged(RuntimeError):
