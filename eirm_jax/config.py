@@ -90,6 +90,8 @@ class TrainConfig:
     """Output directory; default runs/<scene>-<algo>-s<seed>."""
     resume: bool = False
     """Continue from the latest checkpoint in --out."""
+    tensorboard: bool = True
+    """Also write TensorBoard events (<out>/tensorboard/seed_<s>/) of every logged scalar."""
     time_limit_s: Optional[float] = None
     """Stop training after the chunk in which this many seconds of the training loop have
     passed, then evaluate and checkpoint as at the end (a wall-clock budget)."""

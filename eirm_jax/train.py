@@ -10,6 +10,8 @@ scanned iterations (eirm_jax.trainer). Outputs in --out:
   eval.jsonl             deterministic evaluations (every --eval-every steps and at the end)
   checkpoints/<chunk>/   orbax checkpoints of the whole state, written atomically
   training_curves.png    reward, SR, CR, and PL against AL, when the run ends
+  tensorboard/seed_<s>/  TensorBoard events of every metrics.jsonl and eval.jsonl scalar
+                         (--no-tensorboard: none; eirm_jax.tblog)
 
 `--resume` continues from the newest intact checkpoint (a damaged one is moved aside, with a
 message): parameters, optimiser states, beta, buffers, environment states, RNG and counters, so
@@ -38,6 +40,7 @@ EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 # Fields that may differ between a run and its resumption.
 RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes", "out",
+             "tensorboard",
              "eval_noise", "checkpoint_buffers", "time_limit_s"}
 # State leaves a checkpoint leaves out with --checkpoint-buffers False.
 BUFFERS = (".real", ".virtual")
@@ -242,6 +245,13 @@ def run(config, log=print) -> dict:
         log(f"resumed from {ckpt_dir / str(latest)} at env step {chunk_index * steps_per_chunk:,}")
     elif metrics_path.exists() and primary:
         metrics_path.unlink()
+    tb = None
+    if config.tensorboard and primary:
+        from eirm_jax.tblog import TensorBoardLog
+
+        # a resumed run drops the events after its checkpoint, as metrics.jsonl drops rows
+        tb = TensorBoardLog(out, seeds, purge_step=chunk_index * steps_per_chunk + 1
+                            if config.resume else None)
 
     evaluator = None
     eval_path = out / "eval.jsonl"
@@ -257,6 +267,8 @@ def run(config, log=print) -> dict:
         if primary:
             with open(eval_path, "a") as f:
                 f.write("".join(json.dumps(r) + "\n" for r in results))
+            if tb is not None:
+                tb.evaluation(results)
         return results
 
     tty = sys.stderr.isatty()
@@ -281,6 +293,8 @@ def run(config, log=print) -> dict:
         if primary:
             with open(metrics_path, "a") as f:
                 f.write("".join(json.dumps(r) + "\n" for r in new_rows))
+            if tb is not None:
+                tb.rows(new_rows)
             _progress(step, total_chunks * steps_per_chunk, new_rows[0]["env_steps_per_s"],
                       new_rows[0], tty)
         # process 0's clock decides for every process: one that stopped alone would leave the
@@ -298,6 +312,8 @@ def run(config, log=print) -> dict:
             last_eval = step
     final_eval = evaluate(total_chunks * steps_per_chunk)
     checkpointer.close()
+    if tb is not None:
+        tb.close()
     processes.finish()
     if rows and primary:
         window = (tuple(f * config.total_steps for f in config.inject_window)

@@ -110,6 +110,10 @@ NOTEBOOKS = {
                       figures=5, expect="policy's own action kept in"),
     "throughput": Case("throughput.ipynb", dict(REMEASURE=True, SIZE="tiny"),
                        figures=3, expect="re-measured on cpu"),
+    # loads the committed CPU smoke reproduction (experiments.reproduce's own run is tested in
+    # tests/test_train.py)
+    "reproduce": Case("reproduce.ipynb", dict(OUT="results/2026-12-13-cpu/reproduce_smoke"),
+                      figures=5, expect="reproduction in results/2026-12-13-cpu/reproduce_smoke"),
 }
 
 

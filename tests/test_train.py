@@ -371,3 +371,20 @@ def test_reproduce_smoke_writes_every_file_reuses_and_resumes(open_scene, learne
                               "--out", str(tmp_path / "new")]), "smbpo")
     assert (fresh.algo, fresh.seed_list, fresh.resume, fresh.image_height) == (
         "smbpo", (0, 1), False, 8)
+
+
+def test_tensorboard_events_carry_every_logged_scalar(learned):
+    from eirm_jax.tblog import read_scalars
+
+    run = pathlib.Path(learned["eirm"]["out"])
+    scalars = read_scalars(run / "tensorboard" / "seed_0")
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    for key in ("success_rate", "loss_critic", "pl_mean", "beta", "env_steps_per_s"):
+        logged = [(r["step"], r[key]) for r in rows if r.get(key) is not None]
+        assert [s for s, _ in scalars[key]] == [s for s, _ in logged], key
+        np.testing.assert_allclose([v for _, v in scalars[key]], [v for _, v in logged],
+                                   rtol=1e-6, err_msg=key)
+    final = learned["eirm"]["final_eval"]
+    for r in final:
+        (step, value), = scalars[f"eval/{r['noise']}/success_rate"][-1:]
+        assert step == r["step"] and value == pytest.approx(r["success_rate"])
