@@ -18,7 +18,11 @@ SKIP = ("step", "seed", "noise", "scene", "algo")
 
 class TensorBoardLog:
     def __init__(self, out: pathlib.Path, seeds, purge_step: int | None = None):
-        from tensorboardX import SummaryWriter
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:  # a dependency of the package, but a bare environment may lack it
+            raise ValueError("--tensorboard needs tensorboardX (pip install tensorboardX); "
+                             "pass --no-tensorboard to train without TensorBoard events") from None
 
         self.writers = {s: SummaryWriter(str(pathlib.Path(out) / "tensorboard" / f"seed_{s}"),
                                          purge_step=purge_step, flush_secs=30)
