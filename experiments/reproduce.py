@@ -194,7 +194,9 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
     d = plan.out / "runs" / f"{plan.scene}_{algo}"
     out = d / "maze.jsonl"
     if out.is_file():
-        return read_rows(out, last_step=False)
+        rows = read_rows(out, last_step=False)
+        if algo in CONTROLLERS or {r["step"] for r in rows} == {_final_step(d)}:
+            return rows  # rows of the run as it stands (a resumed run is tested again)
     if algo in CONTROLLERS:
         rows = run_evaluation(EvalConfig(controller=algo, scenes="maze", noise=",".join(LEVELS),
                                          episodes=plan.maze_episodes,
@@ -211,6 +213,11 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
     log(f"{algo}: maze zero-shot SR " + " / ".join(
         f"{np.mean([r['success_rate'] for r in rows if r['noise'] == lvl]):.2f}" for lvl in LEVELS))
     return rows
+
+
+def _final_step(run_dir: pathlib.Path):
+    marker = run_dir / "reproduced.json"
+    return json.loads(marker.read_text())["final_step"] if marker.is_file() else None
 
 
 def controller_test(plan: Plan, algo: str, log) -> list[dict]:
@@ -410,7 +417,8 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
 
         d = plan.out / "runs" / f"{plan.scene}_{algo}"
         config = TrainConfig.from_dict(load_config_json(d / "config.json"))
-        cache = d / "maze_traces.npz"  # the episodes, kept: a reused reproduction replots them
+        # the episodes, kept: a reused reproduction replots them (named by the run's step)
+        cache = d / f"maze_traces_{_final_step(d)}.npz"
         if not cache.is_file():
             trainer = Trainer(config)
             init, _, keys, _ = build(trainer, config.seed_list, 1)
@@ -430,7 +438,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
                 saved.update({f"{lvl}/alive": tr["alive"], f"{lvl}/goal": totals["goal"],
                               f"{lvl}/true": tr["true_position"],
                               f"{lvl}/noisy": tr["noisy_position"]})
-            tmp = d / "maze_traces.partial.npz"
+            tmp = d / "maze_traces.partial.npz"  # np.savez keeps a name ending in .npz
             np.savez(tmp, **{k: np.asarray(v) for k, v in saved.items()})
             tmp.replace(cache)
         saved = np.load(cache)

@@ -330,49 +330,6 @@ def test_evaluate_writes_a_video_of_test_episodes(open_scene, learned, tmp_path)
     assert rows and not list(tmp_path.glob("*.partial*"))
 
 
-def test_reproduce_smoke_writes_every_file_reuses_and_resumes(open_scene, learned, tmp_path):
-    """`python -m experiments.reproduce --smoke`: runs found in its directory without the finished
-    marker (the module's EIRM and SAC runs, copied in) are continued from their checkpoints with
-    their stored configs, MPC-CBF is tested, every output is written; a second call reuses
-    everything and trains nothing. (A fresh run's config is checked below; training itself is
-    the module's other tests.)"""
-    from experiments.reproduce import main, parse, run_config
-
-    out = tmp_path / "repro"
-    (out / "runs").mkdir(parents=True)
-    for algo in ("eirm", "sac"):
-        shutil.copytree(learned[algo]["out"], out / "runs" / f"open_{algo}")
-    args = ["--smoke", "--scene", "open", "--seeds", "0", "--algos", "eirm,mpc_cbf",
-            "--ablations", "sac", "--out", str(out)]
-    assert main(args) == 0
-    files = ["table4.md", "fig5_training.png", "fig6_pl_al.png", "fig7_maze.png",
-             "fig8_trajectories.png", "fig9_ablation.png", "summary.json"]
-    for f in files:
-        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["runs"]["eirm"]["resumed"] and summary["runs"]["sac"]["resumed"]
-    assert summary["runs"]["eirm"]["final_step"] == STEPS // CHUNK_STEPS * CHUNK_STEPS
-    table = (out / "table4.md").read_text()
-    for method in ("eirm", "mpc_cbf", "sac"):
-        for level in ("level0", "level1", "level2"):
-            assert f"| {method} | {level} |" in table, (method, level)
-    mpc = [json.loads(x) for x in (out / "runs" / "open_mpc_cbf" / "eval.jsonl").read_text()
-           .splitlines()]  # the controller's rows are a trained run's test rows
-    assert [(r["algo"], r["noise"]) for r in mpc] == [("mpc_cbf", lv) for lv in
-                                                      ("level0", "level1", "level2")]
-    assert all(set(learned["eirm"]["final_eval"][0]) <= set(r) | {"scene", "algo"} for r in mpc)
-    assert set(summary["maze"]) == {"eirm", "mpc_cbf"}
-    assert len(summary["ablation_reward_ratios"]["sac"]) == 5
-    stamps = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.jsonl")}
-    assert main(args) == 0  # everything reused: no run trains or tests again
-    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
-    assert main(args[:-1] + [str(out), "--algos", "moon"]) == 2
-    fresh = run_config(parse(["--smoke", "--scene", "open", "--seeds", "0,1",
-                              "--out", str(tmp_path / "new")]), "smbpo")
-    assert (fresh.algo, fresh.seed_list, fresh.resume, fresh.image_height) == (
-        "smbpo", (0, 1), False, 8)
-
-
 def test_tensorboard_events_carry_every_logged_scalar(learned):
     from eirm_jax.tblog import read_scalars
 

@@ -1,0 +1,61 @@
+"""`python -m experiments.reproduce --smoke` end to end on CPU (issue 11): it trains what is
+missing (seeds vmapped), continues an interrupted run from its checkpoint, tests every method
+(MPC-CBF included) with the Table IV protocol and the maze zero-shot, writes every output, and a
+second call reuses everything. Its own file, so that the test suite's two workers share the load.
+"""
+
+import json
+import shutil
+
+from experiments.reproduce import SMOKE, main, parse, run_config
+
+FILES = ["table4.md", "fig5_training.png", "fig6_pl_al.png", "fig7_maze.png",
+         "fig8_trajectories.png", "fig9_ablation.png", "summary.json"]
+
+
+def test_reproduce_smoke_trains_resumes_tests_and_reuses(tmp_path):
+    out = tmp_path / "repro"
+    args = ["--smoke", "--scene", "office", "--seeds", "0", "--algos", "eirm,mpc_cbf",
+            "--ablations", "sac", "--out", str(out)]
+    assert main(args) == 0
+    for f in FILES:
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    summary = json.loads((out / "summary.json").read_text())
+    steps = SMOKE["total_steps"]
+    assert {a: r["final_step"] for a, r in summary["runs"].items()} == {"eirm": steps,
+                                                                        "sac": steps}
+    assert not summary["runs"]["eirm"]["resumed"]
+    table = (out / "table4.md").read_text()
+    for method in ("eirm", "mpc_cbf", "sac"):
+        for level in ("level0", "level1", "level2"):
+            assert f"| {method} | {level} | 1 |" in table, (method, level)
+    assert "[paper 0.98]" in table  # eirm's office level-0 SR beside ours
+    mpc = [json.loads(x) for x in (out / "runs" / "office_mpc_cbf" / "eval.jsonl").read_text()
+           .splitlines()]  # the controller's rows are a trained run's test rows
+    eirm = [json.loads(x) for x in (out / "runs" / "office_eirm" / "eval.jsonl").read_text()
+            .splitlines()]
+    assert [(r["algo"], r["noise"], r["seed"]) for r in mpc] == [
+        ("mpc_cbf", lv, 0) for lv in ("level0", "level1", "level2")]
+    assert set(eirm[0]) <= set(mpc[0])
+    assert set(summary["maze"]) == {"eirm", "mpc_cbf"}
+    assert len(summary["ablation_reward_ratios"]["sac"]) == 5
+
+    # an interrupted run: its marker and last checkpoint gone, it continues from the one before
+    run = out / "runs" / "office_eirm"
+    (run / "reproduced.json").unlink()
+    checkpoints = sorted((p for p in (run / "checkpoints").iterdir() if p.name.isdigit()),
+                         key=lambda p: int(p.name))
+    shutil.rmtree(checkpoints[-1])
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "runs" / "office_sac").rglob("*.jsonl")}
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs"]["eirm"]["resumed"] and summary["runs"]["eirm"]["final_step"] == steps
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert sorted({r["step"] for r in metrics}) == list(range(steps // 3, steps + 1, steps // 3))
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # the finished run was reused
+    assert main(args[:-1] + [str(out), "--algos", "moon"]) == 2
+
+    fresh = run_config(parse(["--smoke", "--scene", "office", "--seeds", "0,1",
+                              "--out", str(tmp_path / "new")]), "smbpo")
+    assert (fresh.algo, fresh.seed_list, fresh.resume, fresh.image_height) == (
+        "smbpo", (0, 1), False, 8)
