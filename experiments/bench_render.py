@@ -1,0 +1,138 @@
+"""The camera alone (issue 12): frames/s of the fisheye camera for many envs, side by side with
+its ray caster's distances alone and with `vmap(mjx.ray)` over the same rays, printing ratios.
+
+    python experiments/bench_render.py --scenes office,canteen,maze --num-envs 1024,4096,8192 \
+        --sizes 128x160,64x80 [--steps 5] [--mjx-ray-max-envs 1024] [--json out.json]
+
+Per (scene, size, envs): `frames` runs `--steps` frames per env inside one jitted fori_loop,
+each frame from a new heading (so XLA cannot hoist the work), from random free poses of the
+scene; "camera" is `FisheyeCamera.render` (today's caster plus colour and shading, the
+reference path), "caster" its distances alone (`RayCaster.distance`), "mjx.ray" `mjx.ray`
+vmapped over the same rays and envs against the whole model with the robot's body excluded (MJX
+cannot restrict a ray to a geom subset; it tests the robot-free geoms plus the robot's, which
+are excluded). mjx.ray materialises rays x geoms per env, so it runs only up to
+--mjx-ray-max-envs. Median of --repeats timed calls after a warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+import envs  # noqa: E402
+from envs.camera import rotate_yaw  # noqa: E402
+from envs.nav_env import mount_position  # noqa: E402
+
+
+def _timed(fn, *args, repeats):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def poses(env, n: int, seed: int = 0):
+    """n random free poses (x, y, yaw) of the scene (its start points)."""
+    rng = np.random.default_rng(seed)
+    pts = env.start_points[rng.integers(len(env.start_points), size=n)]
+    return jnp.asarray(np.column_stack([pts, rng.uniform(-np.pi, np.pi, n)]), jnp.float32)
+
+
+def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
+          mjx_ray: bool) -> list[dict]:
+    from mujoco import mjx
+
+    env = envs.make(scene, image_height=height, image_width=width)
+    cam, off = env.camera, env.camera_offset
+    data = jax.jit(env.reset)(jax.random.PRNGKey(0)).data  # the scene's geoms (movers at start)
+    xpos, xmat = data.geom_xpos, data.geom_xmat
+    p = poses(env, n)
+
+    def over_frames(frame):
+        def run(p):
+            def body(i, acc):
+                yaw = p[:, 2] + 0.01 * i  # a new view every frame
+                pos = jax.vmap(lambda x, y, w: mount_position(x, y, w, off))(p[:, 0], p[:, 1],
+                                                                             yaw)
+                return acc + jax.vmap(frame)(pos, yaw).sum()
+            return jax.lax.fori_loop(0, steps, body, 0.0)
+        return jax.jit(run)
+
+    dirs0 = jnp.asarray(cam.directions)
+    methods = {
+        "camera": lambda pos, yaw: cam.render(xpos, xmat, pos, yaw),
+        "caster": lambda pos, yaw: jnp.where(jnp.isfinite(d := cam.caster.distance(
+            xpos, xmat, pos, rotate_yaw(dirs0, yaw))[0]), d, 0.0),
+    }
+    if mjx_ray:
+        robot = int(env.geometry.robot_body)
+
+        def ray_frame(pos, yaw):
+            dirs = rotate_yaw(dirs0, yaw)
+            dist, _ = jax.vmap(lambda v: mjx.ray(env.mjx_model, data, pos, v,
+                                                 bodyexclude=robot))(dirs)
+            return jnp.where(dist >= 0, dist, 0.0)
+        methods["mjx.ray"] = ray_frame
+    rows = []
+    for name, frame in methods.items():
+        fn = over_frames(frame)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(p))
+        compile_s = time.perf_counter() - t0
+        t = _timed(fn, p, repeats=repeats)
+        rows.append(dict(scene=scene, num_envs=n, height=height, width=width, method=name,
+                         frames_per_s=n * steps / t, rays_per_s=n * steps * height * width / t,
+                         seconds=t, steps=steps, compile_s=compile_s,
+                         geoms=int(cam.caster.num_geoms),
+                         device=str(jax.devices()[0].device_kind)))
+    ref = rows[0]["frames_per_s"]
+    for r in rows:
+        r["vs_camera"] = r["frames_per_s"] / ref
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", default="office,canteen,maze")
+    ap.add_argument("--num-envs", default="1024,4096,8192")
+    ap.add_argument("--sizes", default="128x160,64x80")
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--mjx-ray-max-envs", type=int, default=1024)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    rows = []
+    for scene in args.scenes.split(","):
+        for size in args.sizes.split(","):
+            h, w = (int(v) for v in size.split("x"))
+            for n in (int(v) for v in args.num_envs.split(",")):
+                for r in bench(scene, n, h, w, args.steps, args.repeats,
+                               n <= args.mjx_ray_max_envs):
+                    rows.append(r)
+                    print(json.dumps(r), flush=True)
+                if args.json:
+                    with open(args.json, "w") as f:
+                        json.dump(rows, f, indent=1)
+    print("\n| scene | HxW | envs | method | frames/s | rays/s | vs camera | compile (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['scene']} | {r['height']}x{r['width']} | {r['num_envs']} | {r['method']} | "
+              f"{r['frames_per_s']:,.0f} | {r['rays_per_s']:.3g} | {r['vs_camera']:.2f}x | "
+              f"{r['compile_s']:.1f} |")
+    print(f"device: {rows[0]['device']}")
+
+
+if __name__ == "__main__":
+    main()
