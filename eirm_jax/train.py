@@ -120,6 +120,24 @@ def check_finite(metrics: dict, first_step: int, num_envs: int) -> None:
                 "; stopping (the last good checkpoint is kept)")
 
 
+def seed_curves(rows: list[dict], key: str, points: int):
+    """`key` over env steps per seed, each smoothed by a moving average over 1/`points` of its
+    rows and cut to the seeds' common length: (steps (n,), values (seeds, n)), or None when no
+    row has the key."""
+    curves = []
+    for seed in sorted({r["seed"] for r in rows}):
+        pts = [(r["step"], r[key]) for r in rows if r["seed"] == seed and r.get(key) is not None]
+        if not pts:
+            continue
+        x, y = np.array(pts, float).T
+        w = max(1, len(y) // points)
+        curves.append((x[w - 1:], np.convolve(y, np.ones(w) / w, mode="valid")))
+    if not curves:
+        return None
+    n = min(len(c[1]) for c in curves)
+    return curves[0][0][-n:], np.stack([c[1][-n:] for c in curves])
+
+
 def plot_curves(rows: list[dict], path: pathlib.Path, title: str,
                 window: Optional[tuple[float, float]] = None) -> None:
     """Reward, SR, CR and PL against AL over env steps: the mean over seeds with a band from the
@@ -133,22 +151,12 @@ def plot_curves(rows: list[dict], path: pathlib.Path, title: str,
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
     panels = [("episode_reward", "mean episode reward"), ("success_rate", "success rate"),
               ("collision_rate", "collision rate"), ("pl_mean", "PL (m) against AL")]
-    seeds = sorted({r["seed"] for r in rows})
     for ax, (key, label) in zip(axes, panels):
-        curves = []
-        for seed in seeds:
-            pts = [(r["step"], r[key]) for r in rows if r["seed"] == seed and r[key] is not None]
-            if not pts:
-                continue
-            x, y = np.array(pts).T
-            w = max(1, len(y) // 20)
-            curves.append((x[w - 1:], np.convolve(y, np.ones(w) / w, mode="valid")))
-        if curves:
-            n = min(len(c[1]) for c in curves)
-            x = curves[0][0][-n:]
-            ys = np.stack([c[1][-n:] for c in curves])
-            ax.plot(x, ys.mean(0), label=f"mean of {len(curves)} seed(s)")
-            if len(curves) > 1:
+        curves = seed_curves(rows, key, 20)
+        if curves is not None:
+            x, ys = curves
+            ax.plot(x, ys.mean(0), label=f"mean of {len(ys)} seed(s)")
+            if len(ys) > 1:
                 ax.fill_between(x, ys.min(0), ys.max(0), alpha=0.25, label="seed range")
         if key == "pl_mean" and rows:
             ax.axhline(rows[0]["alert_limit"], color="red", ls="--", label="AL")

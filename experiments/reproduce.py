@@ -36,7 +36,7 @@ from experiments.tables import markdown, read_rows, summarize  # noqa: E402
 METHODS = ("sac", "sac_lag", "mbpo", "smbpo", "mpc_cbf", "eirm")
 ABLATIONS = ("eirm_wo_nu", "eirm_wo_eu", "mbpo")  # Fig. 9: w/o NU, w/o EU, w/o EIRM
 LEVELS = ("level0", "level1", "level2")
-CONTROLLERS = ("mpc_cbf",)
+from eirm_jax.evaluate import CONTROLLERS  # noqa: E402  (the non-learning methods)
 
 # Table IV of the paper, scenario (a) office and (b) canteen: {method: {level: {metric: mean}}}.
 _PAPER_ROWS = {
@@ -188,7 +188,6 @@ def train(plan: Plan, algo: str, log) -> dict:
 
 
 def maze_test(plan: Plan, algo: str, log) -> list[dict]:
-    from eirm_jax.checkpoint import write_text_atomic
     from eirm_jax.evaluate import EvalConfig, run_evaluation
 
     d = plan.out / "runs" / f"{plan.scene}_{algo}"
@@ -197,19 +196,16 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
         rows = read_rows(out, last_step=False)
         if algo in CONTROLLERS or {r["step"] for r in rows} == {_final_step(d)}:
             return rows  # rows of the run as it stands (a resumed run is tested again)
-    if algo in CONTROLLERS:
+    if algo in CONTROLLERS:  # run_evaluation writes `out` atomically
         rows = run_evaluation(EvalConfig(controller=algo, scenes="maze", noise=",".join(LEVELS),
                                          episodes=plan.maze_episodes,
-                                         seeds=",".join(map(str, plan.seeds)),
-                                         out=str(out) + ".tmp"),
+                                         seeds=",".join(map(str, plan.seeds)), out=str(out)),
                               log=lambda m: None,
                               controller_config=smoke_controller() if plan.smoke else None)
     else:
         rows = run_evaluation(EvalConfig(run=str(d), scenes="maze", noise=",".join(LEVELS),
-                                         episodes=plan.maze_episodes, out=str(out) + ".tmp"),
+                                         episodes=plan.maze_episodes, out=str(out)),
                               log=lambda m: None)
-    write_text_atomic(out, "".join(json.dumps(r) + "\n" for r in rows))
-    pathlib.Path(str(out) + ".tmp").unlink(missing_ok=True)
     log(f"{algo}: maze zero-shot SR " + " / ".join(
         f"{np.mean([r['success_rate'] for r in rows if r['noise'] == lvl]):.2f}" for lvl in LEVELS))
     return rows
@@ -295,18 +291,9 @@ def _measure_ct(plan: Plan, algo: str) -> float:
 
 # ----------------------------------------------------------------------------- figures
 def _curves(rows, key):
-    seeds = sorted({r["seed"] for r in rows})
-    curves = []
-    for s in seeds:
-        pts = [(r["step"], r[key]) for r in rows if r["seed"] == s and r.get(key) is not None]
-        if pts:
-            x, y = np.array(pts, float).T
-            w = max(1, len(y) // 15)
-            curves.append((x[w - 1:], np.convolve(y, np.ones(w) / w, mode="valid")))
-    if not curves:
-        return None
-    n = min(len(c[1]) for c in curves)
-    return curves[0][0][-n:], np.stack([c[1][-n:] for c in curves])
+    from eirm_jax.train import seed_curves
+
+    return seed_curves(rows, key, 15)
 
 
 def _metrics(plan: Plan, algo: str) -> list[dict]:
