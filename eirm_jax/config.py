@@ -45,7 +45,9 @@ class TrainConfig:
     """EIRM-RL and its baselines, one trainer with switches (paper Sec. II-D, III-B)."""
 
     scene: str = "office"
-    """Registered scene to train in (envs.registered())."""
+    """Registered scene to train in (envs.registered()), or several, comma-separated
+    (office,canteen): one agent and one replay over env groups of each scene (--num-envs split
+    evenly), as the paper's maze protocol trains on the static and dynamic scenes together."""
     algo: str = "eirm"
     """sac | sac_lag | mbpo | smbpo | eirm | eirm_wo_nu | eirm_wo_eu (the table of
     eirm_jax/algorithms.py: world model, PL terms, constraint, shield, real/virtual mix)."""
@@ -222,6 +224,11 @@ class TrainConfig:
         return self.inject != "off"
 
     @property
+    def scene_list(self) -> tuple[str, ...]:
+        """The training scenes, in env-group order."""
+        return tuple(v for v in self.scene.split(",") if v) if isinstance(self.scene, str) else ()
+
+    @property
     def seed_list(self) -> tuple[int, ...]:
         if self.seeds is None:
             return (self.seed,)
@@ -271,8 +278,11 @@ def validate(c: TrainConfig) -> None:
     """One-line errors for bad values, before anything compiles."""
     import envs  # the registry (loads MuJoCo); validation needs the scene names
 
-    if c.scene not in envs.registered():
-        refuse("scene", c.scene, ", ".join(envs.registered()))
+    scenes = c.scene_list
+    if (not scenes or any(v not in envs.registered() for v in scenes)
+            or len(set(scenes)) != len(scenes)):
+        refuse("scene", c.scene, "one registered scene or several distinct ones, "
+               "comma-separated, from " + ", ".join(envs.registered()))
     if c.algo not in ALGOS:
         refuse("algo", c.algo, ", ".join(ALGOS))
     if c.noise not in noise_lib.PRESET_NAMES:
@@ -289,10 +299,11 @@ def validate(c: TrainConfig) -> None:
               "comma-separated regimes from " + ", ".join(noise_lib.PRESET_NAMES))
     if c.bias_source != "declared" and c.bias_source not in noise_lib.PRESET_NAMES:
         refuse("bias_source", c.bias_source, "declared, " + ", ".join(noise_lib.PRESET_NAMES))
-    if not envs.scene_spec(c.scene).training and not c.train_on_held_out:
-        refuse("scene", c.scene, "a training scene (" + ", ".join(
+    held_out = [v for v in scenes if not envs.scene_spec(v).training]
+    if held_out and not c.train_on_held_out:
+        refuse("scene", c.scene, "training scenes (" + ", ".join(
             n for n in envs.registered() if envs.scene_spec(n).training)
-            + f"); {c.scene} is held out for zero-shot tests (--train-on-held-out to insist)")
+            + f"); {held_out[0]} is held out for zero-shot tests (--train-on-held-out to insist)")
     if c.risk_form not in RISK_FORMS:
         refuse("risk_form", c.risk_form, ", ".join(RISK_FORMS))
     if c.encoder_dtype not in (None, "float32", "bfloat16"):
@@ -316,6 +327,9 @@ def validate(c: TrainConfig) -> None:
         v = getattr(c, f)
         if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v <= 0):
             refuse(f, v, "a positive integer")
+    if c.num_envs is not None and c.num_envs % len(scenes):
+        refuse("num_envs", c.num_envs, f"a multiple of {len(scenes)}, the number of scenes in "
+               f"--scene={c.scene} (each scene gets an equal env group)")
     for f in ("eval_every", "eval_episodes", "warmup_steps", "model_updates_per_iteration", "seed",
               "augment_pad"):
         v = getattr(c, f)
@@ -407,12 +421,17 @@ def resolve(c: TrainConfig, backend: str) -> tuple[TrainConfig, list[str]]:
     if c.augment_pad is None:
         fills["augment_pad"] = max(1, round(fills.get("image_height", c.image_height) / 21))
     if c.alert_limit is None:
-        fills["alert_limit"] = envs.scene_spec(c.scene).alert_limit
+        limits = {v: envs.scene_spec(v).alert_limit for v in c.scene_list}
+        fills["alert_limit"] = min(limits.values())
+        if len(set(limits.values())) > 1:  # one monitor for the run: the strictest scene's AL
+            notes.append(f"--alert-limit unset: using {fills['alert_limit']:g} m, the smallest "
+                         "of the scenes' ("
+                         + ", ".join(f"{k} {v:g}" for k, v in limits.items()) + ")")
     if c.shield is None:
         fills["shield"] = c.method.shield_default
     if c.real_ratio is None:
         fills["real_ratio"] = c.method.real_ratio
     if c.out is None:
         seeds = c.seeds.replace(",", "-") if c.seeds else str(c.seed)
-        fills["out"] = f"runs/{c.scene}-{c.algo}-s{seeds}"
+        fills["out"] = f"runs/{'+'.join(c.scene_list)}-{c.algo}-s{seeds}"
     return dataclasses.replace(c, **fills), notes

@@ -108,7 +108,7 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
     `random_policy=True` plays uniformly random actions instead (the baseline of tests); it
     needs no camera, so its env does not render."""
     c = trainer.config
-    env = envs.make(scene or c.scene, image_height=c.image_height, image_width=c.image_width,
+    env = envs.make(scene or c.scene_list[0], image_height=c.image_height, image_width=c.image_width,
                     noise=c.noise, render=not random_policy)
 
     def act(params, carry, obs, noise_model, k):
@@ -263,7 +263,7 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
         validate(config)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{cfg_path} is not a training config: {e}") from None
-    scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else [config.scene]
+    scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else list(config.scene_list)
     if not ckpt_dir.is_dir():
         raise CheckpointError(f"--run={ec.run!r}: no checkpoints/ directory")
     trainer = Trainer(config)

@@ -4,7 +4,8 @@ tensorboardX (a maintained writer library; no TensorFlow needed).
 Layout: <out>/tensorboard/seed_<s>/events.out.tfevents.*, one writer per seed, so that
 `tensorboard --logdir runs/` lists every run and seed. Every numeric field of a training row is
 a scalar under the name metrics.jsonl uses (`success_rate`, `loss_critic`, ...); evaluation rows
-go under `eval/<noise level>/<name>`. A resumed run purges the events logged after its
+go under `eval/<noise level>/<name>` (`eval/<scene>/<noise level>/<name>` for a run trained on
+several scenes). A resumed run purges the events logged after its
 checkpoint, as metrics.jsonl drops those rows.
 """
 
@@ -39,7 +40,8 @@ class TensorBoardLog:
                     w.add_scalar(tag_prefix + k, v, r["step"])
 
     def evaluation(self, rows: list[dict]) -> None:
-        self.rows(rows, "eval/{noise}/")
+        several = len({r.get("scene") for r in rows}) > 1  # a run trained on several scenes
+        self.rows(rows, "eval/{scene}/{noise}/" if several else "eval/{noise}/")
 
     def close(self) -> None:
         for w in self.writers.values():

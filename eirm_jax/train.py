@@ -261,17 +261,19 @@ def run(config, log=print) -> dict:
         tb = TensorBoardLog(out, seeds, purge_step=chunk_index * steps_per_chunk + 1
                             if config.resume else None)
 
-    evaluator = None
+    evaluators = {}  # one compiled test loop per training scene
     eval_path = out / "eval.jsonl"
 
     def evaluate(step):
-        nonlocal evaluator
         if config.eval_episodes == 0:
             return None
-        if evaluator is None:
-            evaluator = make_evaluator(trainer, config.eval_episodes)[0]
-        results = [r for noise in config.eval_levels  # every process plays its part
-                   for r in evaluate_seeds(evaluator, state, seeds, step, noise)]
+        for scene in config.scene_list:
+            if scene not in evaluators:
+                evaluators[scene] = make_evaluator(trainer, config.eval_episodes, scene)[0]
+        results = [r for scene in config.scene_list  # every process plays its part
+                   for noise in config.eval_levels
+                   for r in evaluate_seeds(evaluators[scene], state, seeds, step, noise,
+                                           scene=scene)]
         if primary:
             with open(eval_path, "a") as f:
                 f.write("".join(json.dumps(r) + "\n" for r in results))
@@ -368,8 +370,8 @@ def main(argv=None) -> int:
     fe = summary["final_eval"]
     if fe:
         for r in fe:
-            print(f"final evaluation (seed {r['seed']}, {r['episodes']} episodes, {r['noise']} "
-                  f"noise): SR {r['success_rate']:.2f}  CR {r['collision_rate']:.2f}  "
+            print(f"final evaluation ({r['scene']}, seed {r['seed']}, {r['episodes']} episodes, "
+                  f"{r['noise']} noise): SR {r['success_rate']:.2f}  CR {r['collision_rate']:.2f}  "
                   f"reward {r['episode_reward']:.1f}  AV {r['average_velocity']:.2f} m/s")
     print(f"done in {summary['total_s']:.0f} s; outputs in {summary['out']}")
     return 0

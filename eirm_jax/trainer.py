@@ -100,10 +100,19 @@ class Trainer:
         validate(config)
         self.config = c = config
         self.traces = collections.Counter()  # how often each jitted entry point was traced
-        self.env = envs.AutoReset(envs.make(
-            c.scene, image_height=c.image_height, image_width=c.image_width, noise=c.noise))
-        self.base_env = self.env.env
+        self.scene_envs = [envs.make(name, image_height=c.image_height,
+                                     image_width=c.image_width, noise=c.noise)
+                           for name in c.scene_list]
         self.num_envs = c.num_envs
+        # one scene: a vmap of AutoReset over the envs; several: an env group per scene
+        # (envs.SceneGroups), each its own vmap, as their MJX data differ in shape
+        self.env = envs.AutoReset(self.scene_envs[0])
+        self.vec = (None if len(self.scene_envs) == 1 else envs.SceneGroups(
+            self.scene_envs, [c.num_envs // len(self.scene_envs)] * len(self.scene_envs)))
+        self.base_env = self.scene_envs[0]  # what the scenes share: the task config, regimes
+        # eq. 7's d_max of each env's scene, for the synthetic rollouts' reward and success
+        self.env_d_max = np.repeat(np.array([e.d_max for e in self.scene_envs], np.float32),
+                                   c.num_envs // len(self.scene_envs))
         self.state_size = envs.STATE_SIZE
         # several seeds are one vmapped program: their encoders run as a loop of plain
         # convolutions (eirm_jax.networks.unrolled_under_vmap), not as grouped ones
@@ -160,7 +169,7 @@ class Trainer:
     def init(self, rng: jax.Array) -> TrainState:
         c = self.config
         k_env, k_net, k_model, rng = jax.random.split(rng, 4)
-        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.num_envs))
+        env_state = self.reset_envs(jax.random.split(k_env, self.num_envs))
         obs = env_state.obs
         params = self.nets.init(k_net, obs["image"][:1], obs["state"][:1], c.init_alpha)
         critic_params = (params.encoder, params.critic, params.cost_critic)
@@ -177,6 +186,30 @@ class Trainer:
             model=model, beta=jnp.float32(c.beta_init if c.constrained else 0.0), env=env_state,
             real=real, virtual=virtual, episode_return=jnp.zeros(self.num_envs), rng=rng,
             iteration=jnp.int32(0))
+
+    # ------------------------------------------------------------------ the envs
+    def reset_envs(self, keys: jax.Array):
+        """The batch of `num_envs` envs (an `envs.State`, or an `envs.GroupedState` of one
+        group per scene), every episode under the base regime."""
+        if self.vec is not None:
+            return self.vec.reset(keys)
+        return jax.vmap(self.env.reset)(keys)
+
+    def step_envs(self, env_state, action: jax.Array, regime):
+        """Steps every env (auto-resetting finished ones, new episodes under `regime`)."""
+        if self.vec is not None:
+            return self.vec.step(env_state, action, regime)
+        return jax.vmap(self.env.step, in_axes=(0, 0, None))(env_state, action, regime)
+
+    def source_d_max(self, env_in_group: jax.Array):
+        """Eq. 7's d_max of the scenes of sampled envs, given as (G, n) indices within the
+        replay's G groups (`RealBuffer.sample_index`): flat (G * n,) with several scenes, the
+        one scene's number otherwise."""
+        if self.vec is None:
+            return self.base_env.d_max
+        g = env_in_group.shape[0]
+        index = jnp.arange(g)[:, None] * (self.num_envs // g) + env_in_group
+        return jnp.asarray(self.env_d_max)[index.reshape(-1)]
 
     # ------------------------------------------------------------------ the monitor
     def bias_variance(self, noise_model) -> jax.Array:
@@ -311,7 +344,7 @@ class Trainer:
         source_ended = t.terminal  # (1) above
         mparams = ts.model.params
         noise_model = self.regimes.model(t.regime)  # the source episodes' declared noise
-        d_max = self.base_env.d_max
+        d_max = self.source_d_max(env)  # (R,) with several scenes, else a number
 
         context = self.model_context(noise_model)
         dd = GOAL_DISTANCE
@@ -471,7 +504,7 @@ class Trainer:
                                    explore_uniform=jnp.broadcast_to(warm, (self.num_envs,)),
                                    noise_model=noise_model)
         regime = self.scheduled_regime(ts.iteration)
-        new_env = jax.vmap(self.env.step, in_axes=(0, 0, None))(ts.env, action, regime)
+        new_env = self.step_envs(ts.env, action, regime)
         valid = 1.0 - new_env.info["first"]
         terminal = new_env.done * (1.0 - new_env.info["truncation"])
         # the executed action's constraint signal: EIRM of its PL with the observed cost as c_t
@@ -595,6 +628,11 @@ def build(trainer, seeds, devices: Optional[int] = None):
         raise ValueError(
             f"--devices={n} is invalid; allowed: a divisor of {trainer.groups}, the replay group "
             "count gcd(num_envs, real/virtual batch, rollout batch, ensemble batch)")
+    if trainer.vec is not None and min(trainer.vec.sizes) % n:
+        raise ValueError(
+            f"--devices={n} is invalid; allowed: a divisor of {min(trainer.vec.sizes)}, the envs "
+            f"of each scene's group ({len(trainer.vec.sizes)} scenes share --num-envs="
+            f"{trainer.num_envs})")
     mesh = Mesh(np.array(available[:n]), ("data",))
     multi = len(seeds) > 1
     init_fn = jax.vmap(trainer.init) if multi else trainer.init

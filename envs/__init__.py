@@ -22,7 +22,7 @@ from envs.errors import invalid
 from envs.nav_env import STATE_FIELDS, STATE_SIZE, EnvConfig, NavEnv, State
 from envs.scene import MoverSpec, SceneSpec
 from envs.scenes import BUILTIN_SCENES
-from envs.wrappers import AutoReset
+from envs.wrappers import AutoReset, GroupedState, SceneGroups
 
 _REGISTRY: dict[str, SceneSpec] = {}
 
@@ -69,6 +69,7 @@ for _spec in BUILTIN_SCENES:
     register(_spec)
 
 __all__ = [
-    "AutoReset", "EnvConfig", "MoverSpec", "NavEnv", "STATE_FIELDS", "STATE_SIZE", "SceneSpec",
-    "State", "default_config", "make", "make_config", "register", "registered", "scene_spec",
+    "AutoReset", "EnvConfig", "GroupedState", "MoverSpec", "NavEnv", "STATE_FIELDS", "STATE_SIZE",
+    "SceneGroups", "SceneSpec", "State", "default_config", "make", "make_config", "register",
+    "registered", "scene_spec",
 ]

@@ -282,7 +282,7 @@ def test_time_limit_ends_the_run_with_an_evaluation(open_scene, learned, tmp_pat
     from eirm_jax.train import main
 
     out = tmp_path / "run"
-    assert main(_cli_args(algo="eirm", eval_episodes=4, eval_noise="level0", out=str(out),
+    assert main(_cli_args(algo="eirm", eval_episodes=32, eval_noise="level0", out=str(out),
                           total_steps=3 * CHUNK_STEPS, time_limit_s=0.001)) == 0
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [CHUNK_STEPS]

@@ -1,0 +1,100 @@
+"""Training on several scenes at once (`--scene office,canteen`): env groups of each scene in one
+program, one replay and one agent; each group steps exactly as a single-scene env would; the
+final evaluation and the test command cover every training scene; the maze takes the policy
+zero-shot; bad scene lists are refused in one line."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+
+SIZE = dict(image_height=8, image_width=10)
+
+
+def test_scene_groups_step_each_group_as_its_own_scene():
+    office = envs.make("office", **SIZE)
+    canteen = envs.make("canteen", **SIZE)
+    vec = envs.SceneGroups([office, canteen], [2, 3])
+    keys = jax.random.split(jax.random.PRNGKey(3), 5)
+    actions = jax.random.uniform(jax.random.PRNGKey(4), (5, 2), minval=-1, maxval=1)
+    parts = ((office, slice(0, 2)), (canteen, slice(2, 5)))
+
+    @jax.jit
+    def both():  # one compilation: the grouped env and each scene's env alone
+        grouped = vec.step(vec.reset(keys), actions, jnp.int32(1))
+        alone = []
+        for env, sl in parts:
+            single = envs.AutoReset(env)
+            s = jax.vmap(single.reset)(keys[sl])
+            alone.append(jax.vmap(single.step, in_axes=(0, 0, None))(s, actions[sl],
+                                                                      jnp.int32(1)))
+        return grouped, alone
+
+    state, alone = both()
+    for i, (_, sl) in enumerate(parts):
+        np.testing.assert_array_equal(state.groups[i].obs["image"], alone[i].obs["image"])
+        np.testing.assert_allclose(state.groups[i].obs["state"], alone[i].obs["state"], rtol=1e-6)
+        np.testing.assert_array_equal(state.obs["image"][sl], alone[i].obs["image"])
+        np.testing.assert_array_equal(state.reward[sl], alone[i].reward)
+        np.testing.assert_array_equal(state.info["true_state"][sl], alone[i].info["true_state"])
+    # the concatenated view has every env; per-scene info (pedestrians) stays in the groups
+    assert state.obs["image"].shape[0] == 5 and state.done.shape == (5,)
+    assert state.info["noise_model"].regime.shape == (5,)
+    with pytest.raises(ValueError, match="one positive group size per scene"):
+        envs.SceneGroups([office, canteen], [2])
+
+
+def test_one_agent_trains_on_office_and_canteen_and_is_tested_in_each(tmp_path):
+    from eirm_jax.config import TrainConfig
+    from eirm_jax.evaluate import EvalConfig, run_evaluation
+    from eirm_jax.train import run
+    from eirm_jax.trainer import Trainer
+
+    cfg = TrainConfig(scene="office,canteen", algo="sac", num_envs=4, total_steps=200,
+                      iterations_per_chunk=25, updates_per_iteration=1, warmup_steps=40,
+                      batch_size=16, buffer_size=400, latent_size=8, hidden_sizes=(16, 16),
+                      channels=(4, 4, 4), eval_episodes=2, eval_noise="level0",
+                      tensorboard=False, out=str(tmp_path / "run"), **SIZE)
+    summary = run(cfg, log=lambda m: None)
+    assert [(r["scene"], r["noise"]) for r in summary["final_eval"]] == [
+        ("office", "level0"), ("canteen", "level0")]
+    assert summary["chunk_compilations"] == 1
+    for r in summary["metrics"]:
+        assert np.isfinite(r["loss_critic"]), r
+
+    from eirm_jax.config import resolve
+
+    trainer = Trainer(resolve(cfg, "cpu")[0])
+    assert trainer.vec.sizes == (2, 2)
+    office, canteen = (envs.make(s, **SIZE) for s in ("office", "canteen"))
+    np.testing.assert_allclose(trainer.env_d_max, [office.d_max] * 2 + [canteen.d_max] * 2)
+    assert office.d_max != canteen.d_max
+    # synthetic rollouts score each source transition with its own scene's d_max: replay
+    # indices (group, env within group) over 2 groups of 2 envs map to envs 0-1 / 2-3
+    np.testing.assert_allclose(trainer.source_d_max(jnp.array([[0, 1, 1], [0, 1, 0]])),
+                               [office.d_max] * 3 + [canteen.d_max] * 3)
+    assert trainer.config.alert_limit == 0.3  # the stricter of the two scenes' AL
+
+    # the test command defaults to every training scene
+    rows = run_evaluation(EvalConfig(run=cfg.out, noise="level0", episodes=2,
+                                     out=str(tmp_path / "t.jsonl")), log=lambda m: None)
+    assert [r["scene"] for r in rows] == ["office", "canteen"]
+    final = {r["scene"]: r for r in summary["final_eval"]}
+    for r in rows:
+        assert r["success_rate"] == final[r["scene"]]["success_rate"]
+        assert r["episode_reward"] == pytest.approx(final[r["scene"]]["episode_reward"], rel=1e-5)
+
+
+def test_bad_scene_lists_are_refused(capsys, tmp_path):
+    from eirm_jax.train import main
+
+    cases = [(["--scene", "office,maze"], "maze is held out"),
+             (["--scene", "office,office"], "--scene='office,office'"),
+             (["--scene", "office,moon"], "--scene='office,moon'"),
+             (["--scene", "office,canteen", "--num-envs", "3"], "--num-envs=3")]
+    for args, message in cases:
+        assert main(args + ["--out", str(tmp_path / "x")]) == 2, args
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
