@@ -3,7 +3,8 @@
     python experiments/concurrent_runs.py --out $OUT/runs --deadline-s 560 \
         --job "eirm::--algo eirm --seeds 0,1,2 --total-steps 96000" \
         --job "sac::--algo sac --seeds 0,1,2 --total-steps 96000" \
-        [--maze-episodes 20] [--common "--scene office --eval-episodes 100"]
+        [--maze-episodes 20] [--common "--scene office --eval-episodes 100"] \
+        [--pack $OUT/runs.tar.gz --video $OUT]
 
 Each job is `NAME::FLAGS` for `python -m eirm_jax.train` (its --out is OUT/NAME); the jobs share
 the GPU (XLA_PYTHON_CLIENT_MEM_FRACTION = 0.9 / jobs each, no preallocation beyond it). After
@@ -30,13 +31,17 @@ import time
 T0 = time.time()
 
 
+PACK: pathlib.Path | None = None  # --pack; default OUT.tar.gz
+
+
 def pack(out: pathlib.Path) -> None:
-    tmp = out.with_name(out.name + ".tar.gz.tmp")
+    target = PACK or out.with_name(out.name + ".tar.gz")
+    tmp = target.with_name(target.name + ".tmp")
     with tarfile.open(tmp, "w:gz") as tar:
         for path in sorted(out.rglob("*")):
             if path.is_file() and "checkpoints" not in path.parts:
                 tar.add(path, arcname=str(path.relative_to(out.parent)))
-    os.replace(tmp, out.with_name(out.name + ".tar.gz"))
+    os.replace(tmp, target)
 
 
 def launch(cmds: dict[str, list[str]], out: pathlib.Path, env: dict, deadline: float,
@@ -83,7 +88,17 @@ def main(argv=None) -> int:
     ap.add_argument("--maze-deadline-s", type=float, default=None,
                     help="when the maze tests are stopped (default: --deadline-s + 30)")
     ap.add_argument("--maze-episodes", type=int, default=20)
+    ap.add_argument("--pack", default=None,
+                    help="where the tarball goes (default OUT.tar.gz); with --out outside the "
+                         "folder that comes home, only the pack and --video files travel")
+    ap.add_argument("--video", default=None,
+                    help="folder for a GIF of 2 level-0 test episodes of each finished run "
+                         "(eirm_jax.evaluate --video), made after the maze tests")
+    ap.add_argument("--video-deadline-s", type=float, default=None,
+                    help="when the video jobs are stopped (default: maze deadline + 60)")
     args = ap.parse_args(argv)
+    global PACK
+    PACK = pathlib.Path(args.pack) if args.pack else None
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = dict(j.split("::", 1) for j in args.job)
@@ -100,6 +115,17 @@ def main(argv=None) -> int:
                         "--out", str(out / name / "maze.jsonl")]
                  for name, code in codes.items() if code == 0}
         launch(tests, out, env, args.maze_deadline_s or args.deadline_s + 30, "_maze")
+        pack(out)
+    if args.video:
+        video_dir = pathlib.Path(args.video)
+        video_dir.mkdir(parents=True, exist_ok=True)
+        videos = {name: [sys.executable, "-m", "eirm_jax.evaluate", "--run", str(out / name),
+                         "--noise", "level0", "--episodes", "2", "--video-episodes", "2",
+                         "--video-stride", "3", "--video", str(video_dir / f"{name}.gif"),
+                         "--out", str(out / name / "video_test.jsonl")]
+                  for name, code in codes.items() if code == 0}
+        launch(videos, out, env, args.video_deadline_s
+               or (args.maze_deadline_s or args.deadline_s + 30) + 60, "_video")
         pack(out)
     print(f"\n{'run':>10} {'scene':>8} {'noise':>7} {'seed':>4}  SR    CR    AV    MV")
     for name in jobs:
