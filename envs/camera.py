@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs.raycast import GEOM_PLANE, RayCaster
+from envs.raycast import GEOM_PLANE, CulledCaster, Hit, RayCaster
 
 BACKGROUND = np.array([196.0, 204.0, 214.0], np.float32)  # ceiling / beyond the walls
 FLOOR_TILE = 0.5  # metres; a chequered floor gives vision a sense of motion and distance
@@ -53,10 +53,19 @@ def rotate_yaw(vectors: jax.Array, yaw: jax.Array) -> jax.Array:
 class FisheyeCamera:
     """Renders float RGB images in [0, 255] of the geoms `geom_ids` of `model`."""
 
-    def __init__(self, model: mujoco.MjModel, geom_ids, height: int, width: int, fov_deg: float):
+    def __init__(self, model: mujoco.MjModel, geom_ids, height: int, width: int, fov_deg: float,
+                 mount_height: float | None = None, culling: bool = True):
+        """`mount_height`: the camera's fixed height over the floor, which the culling caster
+        (envs.raycast.CulledCaster) needs; without it, or with `culling=False`, every ray is
+        tested against every geom (RayCaster, the reference path), as are images of fewer than
+        `CulledCaster.MIN_RAYS` pixels, where brute force costs less."""
         self.height, self.width, self.fov_deg = int(height), int(width), float(fov_deg)
         self.caster = RayCaster(model, geom_ids)
         self.directions = fisheye_directions(self.height, self.width, self.fov_deg)
+        use = (culling and mount_height is not None
+               and self.directions.shape[0] >= CulledCaster.MIN_RAYS)
+        self.culled = (CulledCaster(model, geom_ids, self.directions, float(mount_height))
+                       if use else None)
         self.colours = np.asarray(model.geom_rgba[:, :3] * 255.0, np.float32)
         self.is_plane = np.asarray(model.geom_type == GEOM_PLANE)
 
@@ -64,7 +73,12 @@ class FisheyeCamera:
                ) -> jax.Array:
         """One frame (H, W, 3) float32 from a camera at `position` (3,) heading `yaw`."""
         dirs = rotate_yaw(jnp.asarray(self.directions), yaw)
-        hit = self.caster.cast(xpos, xmat, position, dirs)
+        if self.culled is not None:  # the camera sits at its mount height: culling holds
+            t, g = self.culled.distance(xpos, xmat, position, None, yaw)
+            points = position + jnp.where(jnp.isfinite(t), t, 0.0)[:, None] * dirs
+            hit = Hit(distance=t, geom=g, normal=self.caster.normal(xpos, xmat, points, g))
+        else:
+            hit = self.caster.cast(xpos, xmat, position, dirs)
         found = jnp.isfinite(hit.distance)
         t = jnp.where(found, hit.distance, 0.0)
         point = position + t[:, None] * dirs

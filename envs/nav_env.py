@@ -78,6 +78,9 @@ class EnvConfig:
     """Fisheye field of view across the image width, degrees (paper: 210)."""
     render: bool = True
     """Render the camera. False drops "image" from the observation (physics-only runs)."""
+    camera_culling: bool = True
+    """Render with per-frame culling of the upright boxes (envs.raycast.CulledCaster); False
+    tests every ray against every geom (the reference path)."""
     goal_marker: bool = True
     """Draw the goal as a visible green post, so that vision can correct biased odometry."""
     pixel_noise_std: float = 3.0
@@ -144,7 +147,8 @@ class EnvConfig:
             need(getattr(self, f) >= 0, f, ">= 0")
         need(self.min_start_goal_distance is None or self.min_start_goal_distance >= 0,
              "min_start_goal_distance", "None or >= 0")
-        for f in ("render", "goal_marker", "random_bias_sign", "physics_contacts"):
+        for f in ("render", "camera_culling", "goal_marker", "random_bias_sign",
+                  "physics_contacts"):
             need(isinstance(getattr(self, f), bool), f, "True or False")
 
 
@@ -248,7 +252,9 @@ class NavEnv:
         if not config.goal_marker:
             camera_geoms = np.setdiff1d(camera_geoms, geo.goal_geoms)
         self.camera = (FisheyeCamera(model, camera_geoms, config.image_height, config.image_width,
-                                     config.fov_deg) if config.render else None)
+                                     config.fov_deg, mount_height=float(self.camera_offset[2]),
+                                     culling=config.camera_culling)
+                       if config.render else None)
         self.rangefinder = Rangefinder(model, geo.obstacle_geoms, config.num_range_rays,
                                        config.range_max, half_length, half_width)
         self.movers = Movers(spec.movers)

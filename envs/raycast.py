@@ -222,32 +222,208 @@ class RayCaster:
         return best_t, best_id
 
     def normal(self, xpos, xmat, points, geom):
-        """World-frame outward normal at hit `points` (R, 3) on geoms `geom` (R,)."""
+        """World-frame outward normal at hit `points` (R, 3) on geoms `geom` (R,).
+
+        Written as explicit per-component arithmetic on (R,) arrays (as `distance` is): a
+        batched 3 x 3 `einsum` per ray would be a separate, unfused kernel."""
         xpos = jnp.asarray(xpos, jnp.float32)
-        xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 3, 3))
+        xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 9))
         g = jnp.maximum(geom, 0)
-        p, m = xpos[g], xmat[g]  # (R, 3), (R, 3, 3)
-        local = jnp.einsum("rji,rj->ri", m, points - p)
+        p, m = xpos[g], xmat[g]  # (R, 3), (R, 9) row-major: m[:, 3 j + i] = R[j, i]
+        rel = [points[:, j] - p[:, j] for j in range(3)]
+        local = [rel[0] * m[:, i] + rel[1] * m[:, 3 + i] + rel[2] * m[:, 6 + i] for i in range(3)]
         size = jnp.asarray(self._size)[g]
         gtype = jnp.asarray(self._type)[g]
         # box: the face whose normalised coordinate is largest
-        rel = jnp.abs(local) / jnp.maximum(size, _EPS)
-        axis = jnp.argmax(rel, axis=-1)
-        n_box = jax.nn.one_hot(axis, 3) * jnp.sign(jnp.take_along_axis(local, axis[:, None], -1))
-        # capsule: away from the nearest point of the axis segment
-        zc = jnp.clip(local[:, 2], -size[:, 1], size[:, 1])
-        n_cap = local - jnp.stack([jnp.zeros_like(zc), jnp.zeros_like(zc), zc], -1)
-        n_sph = local
-        n_pln = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), local.shape)
-        n = jnp.where((gtype == GEOM_BOX)[:, None], n_box,
-                      jnp.where((gtype == GEOM_CAPSULE)[:, None], n_cap,
-                                jnp.where((gtype == GEOM_SPHERE)[:, None], n_sph, n_pln)))
-        n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), _EPS)
-        world = jnp.einsum("rij,rj->ri", m, n)
-        return jnp.where((geom >= 0)[:, None], world, 0.0)
+        rel_n = [jnp.abs(local[i]) / jnp.maximum(size[:, i], _EPS) for i in range(3)]
+        ax0 = (rel_n[0] >= rel_n[1]) & (rel_n[0] >= rel_n[2])
+        ax1 = ~ax0 & (rel_n[1] >= rel_n[2])
+        ax2 = ~ax0 & ~ax1
+        n_box = [jnp.where(a, jnp.sign(local[i]), 0.0) for i, a in enumerate((ax0, ax1, ax2))]
+        # capsule: away from the nearest point of the axis segment; sphere: from the centre
+        zc = jnp.clip(local[2], -size[:, 1], size[:, 1])
+        n_cap = [local[0], local[1], local[2] - zc]
+        is_box, is_cap = gtype == GEOM_BOX, gtype == GEOM_CAPSULE
+        is_sph = gtype == GEOM_SPHERE
+        n = [jnp.where(is_box, n_box[i], jnp.where(is_cap, n_cap[i], jnp.where(
+            is_sph, local[i], 1.0 if i == 2 else 0.0))) for i in range(3)]
+        norm = jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), _EPS)
+        n = [x / norm for x in n]
+        world = [m[:, 3 * j] * n[0] + m[:, 3 * j + 1] * n[1] + m[:, 3 * j + 2] * n[2]
+                 for j in range(3)]
+        return jnp.where((geom >= 0)[:, None], jnp.stack(world, -1), 0.0)
 
     def cast(self, xpos, xmat, origin, dirs) -> Hit:
         """Distances, geom ids and normals for R rays from one origin."""
         t, g = self.distance(xpos, xmat, origin, dirs)
         points = origin + jnp.where(jnp.isfinite(t), t, 0.0)[:, None] * dirs
         return Hit(distance=t, geom=g, normal=self.normal(xpos, xmat, points, g))
+
+
+class CulledCaster:
+    """The camera's ray caster with per-frame culling, exact where its candidate lists hold.
+
+    The scenes are 2.5-D: obstacles are upright boxes on a floor, the camera sits at a fixed
+    height. A ray's azimuth (its direction in the floor plane) decides which footprints it can
+    cross, and its elevation how far over the floor it travels between the lowest bottom and the
+    highest top of those boxes. So the rays are sorted once, at construction, into cells of
+    `rays_per_cell` rays (by camera-frame azimuth, then elevation); each cell has a static
+    azimuth interval and a static horizontal reach. Per frame, every upright box whose bounding
+    circle's angular interval (seen from the camera) overlaps a cell's, and whose nearest point
+    is within the cell's reach, is a candidate for that cell; each cell tests its `candidates`
+    nearest candidates only (`lax.top_k`), instead of every box. Planes, capsules, spheres,
+    tilted geoms and boxes wider than `max_radius` (walls) are tested against every ray, as
+    `RayCaster` does.
+
+    A cell with more candidates than `candidates` drops the farthest ones; `overflow` counts
+    such cells, and the exactness test against `mujoco.mj_ray` bounds what they cost (the
+    defaults, 32-ray cells in 8 elevation bands with 8 candidates, were chosen on 128 random
+    poses a scene at 128 x 160: about 1 % of office cells overflow, and 99.997 % of pixels hit
+    the same geom as the reference, the walls being always tested). The
+    reference path is `RayCaster` over the same geoms (`FisheyeCamera(..., culling=False)`).
+    """
+
+    # below this many rays a frame's brute force costs less than choosing candidates
+    MIN_RAYS = 4096
+
+    def __init__(self, model: mujoco.MjModel, geom_ids, dirs: np.ndarray, origin_z: float,
+                 rays_per_cell: int = 32, elevation_bands: int = 8, candidates: int = 8,
+                 max_radius: float = 1.5):
+        geom_ids = np.asarray(sorted(set(int(g) for g in geom_ids)), np.int32)
+        self.full = RayCaster(model, geom_ids)  # normals, and the reference
+        upright = _upright_geoms(model, geom_ids)
+        size = np.asarray(model.geom_size[geom_ids], np.float32)
+        radius = np.hypot(size[:, 0], size[:, 1])
+        box = model.geom_type[geom_ids] == GEOM_BOX
+        culled = box & upright & (radius <= max_radius)
+        self.culled_ids = geom_ids[culled]
+        rest = geom_ids[~culled]
+        self.rest = RayCaster(model, rest) if rest.size else None
+        self.candidates = int(min(candidates, max(1, self.culled_ids.size)))
+        self._size = jnp.asarray(size[culled]) if culled.any() else None
+        self._radius = np.asarray(radius[culled], np.float32)
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        zc = data.geom_xpos[self.culled_ids, 2] if culled.any() else np.zeros(0)
+        top = float(np.max(zc + size[culled, 2])) if culled.any() else origin_z
+        bottom = float(np.min(zc - size[culled, 2])) if culled.any() else origin_z
+
+        dirs = np.asarray(dirs, np.float32)
+        r = dirs.shape[0]
+        azimuth = np.arctan2(dirs[:, 1], dirs[:, 0])
+        n_cells = max(1, r // rays_per_cell)
+        per = -(-r // n_cells)
+        order = np.argsort(azimuth, kind="stable")
+        bands = max(1, min(elevation_bands, per))
+        # azimuth chunks of bands x per rays, each split into elevation bands of `per` rays
+        chunk = per * bands
+        perm = []
+        for start in range(0, r, chunk):
+            idx = order[start:start + chunk]
+            idx = idx[np.argsort(dirs[idx, 2], kind="stable")]
+            perm.append(idx)
+        perm = np.concatenate(perm)
+        pad = (-perm.size) % per
+        perm = np.concatenate([perm, np.repeat(perm[-1:], pad)])
+        self.cells = perm.size // per
+        self.per_cell = per
+        self.perm = perm.astype(np.int32)  # cell-major ray order -> pixel index
+        inverse = np.empty(r, np.int32)
+        inverse[self.perm[::-1]] = np.arange(self.perm.size, dtype=np.int32)[::-1]
+        self.inverse = inverse  # pixel -> its (first) slot in cell-major order
+        cell_dirs = dirs[self.perm].reshape(self.cells, per, 3)
+        az = np.arctan2(cell_dirs[..., 1], cell_dirs[..., 0])
+        # each cell's azimuth interval as a centre and half-width (the cells of one chunk are
+        # contiguous in sorted azimuth; nothing wraps but the chunk holding +-pi, widened)
+        lo, hi = az.min(1), az.max(1)
+        wraps = (hi - lo) > np.pi
+        shifted = np.where(az < 0, az + 2 * np.pi, az)
+        lo = np.where(wraps, shifted.min(1), lo)
+        hi = np.where(wraps, shifted.max(1), hi)
+        self.cell_mid = ((lo + hi) / 2).astype(np.float32)
+        self.cell_half = ((hi - lo) / 2).astype(np.float32)
+        h = np.hypot(cell_dirs[..., 0], cell_dirs[..., 1])
+        dz = cell_dirs[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            reach = np.where(dz > 1e-9, (top - origin_z) * h / dz,
+                             np.where(dz < -1e-9, (origin_z - bottom) * h / -dz, np.inf))
+        self.cell_reach = np.maximum(np.nan_to_num(reach.max(1), posinf=np.float32(3e38)),
+                                     0.0).astype(np.float32)
+        self.cell_dirs = cell_dirs
+
+    def _candidates(self, xpos, origin, yaw):
+        """(cells, K) culled-geom indices (into culled_ids), their validity, and the overflow
+        count (cells with more candidates than K)."""
+        c = xpos[self.culled_ids]
+        rx, ry = c[:, 0] - origin[0], c[:, 1] - origin[1]
+        dist = jnp.sqrt(rx * rx + ry * ry)
+        rad = jnp.asarray(self._radius)
+        phi = jnp.arctan2(ry, rx) - yaw
+        width = jnp.where(dist > rad, jnp.arcsin(jnp.minimum(rad / jnp.maximum(dist, 1e-9), 1.0)),
+                          np.float32(np.pi))
+        near = jnp.maximum(dist - rad, 0.0)
+        gap = phi[None, :] - jnp.asarray(self.cell_mid)[:, None]
+        gap = jnp.abs(jnp.pi - jnp.mod(jnp.pi - gap, 2 * jnp.pi))  # |wrap(gap)|
+        hit = ((gap <= width[None, :] + jnp.asarray(self.cell_half)[:, None] + 1e-4)
+               & (near[None, :] <= jnp.asarray(self.cell_reach)[:, None]))
+        key = jnp.where(hit, near[None, :], INF)
+        neg, idx = jax.lax.top_k(-key, self.candidates)
+        overflow = jnp.sum(jnp.sum(hit, axis=1) > self.candidates)
+        return idx, jnp.isfinite(neg), overflow
+
+    def distance(self, xpos, xmat, origin, dirs_unused, yaw) -> tuple[jax.Array, jax.Array]:
+        """Nearest hit of each camera ray (pixel order): (distance (R,), geom id (R,))."""
+        t, g, _ = self.distance_with_overflow(xpos, xmat, origin, yaw)
+        return t, g
+
+    def distance_with_overflow(self, xpos, xmat, origin, yaw):
+        origin = jnp.asarray(origin, jnp.float32)
+        xpos = jnp.asarray(xpos, jnp.float32)
+        xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 3, 3))
+        cam = jnp.asarray(self.cell_dirs)  # (C, n, 3) camera frame
+        cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+        dx = cy * cam[..., 0] - sy * cam[..., 1]
+        dy = sy * cam[..., 0] + cy * cam[..., 1]
+        dz = cam[..., 2]
+        best_t = jnp.full(dx.shape, INF)
+        best_id = jnp.full(dx.shape, -1, jnp.int32)
+        overflow = jnp.int32(0)
+        if self.culled_ids.size:
+            idx, valid, overflow = self._candidates(xpos, origin, yaw)  # (C, K)
+            ids = jnp.asarray(self.culled_ids)[idx]
+            centre = xpos[ids]  # (C, K, 3)
+            rc, rs = xmat[ids][..., 0, 0], xmat[ids][..., 1, 0]  # rotation about z
+            size = self._size[idx]  # (C, K, 3)
+            rel = origin - centre
+            o = [rel[..., 0] * rc + rel[..., 1] * rs, rel[..., 1] * rc - rel[..., 0] * rs,
+                 rel[..., 2]]
+            o = [x[:, None, :] for x in o]  # (C, 1, K)
+            d = [dx[..., None] * rc[:, None] + dy[..., None] * rs[:, None],
+                 dy[..., None] * rc[:, None] - dx[..., None] * rs[:, None], dz[..., None]]
+            tn, tf = -INF, INF
+            for i in range(3):
+                s = size[:, None, :, i]
+                inv = 1.0 / jnp.where(jnp.abs(d[i]) < _EPS, _EPS, d[i])
+                t1 = (-s - o[i]) * inv
+                t2 = (s - o[i]) * inv
+                tn = jnp.maximum(tn, jnp.minimum(t1, t2))
+                tf = jnp.minimum(tf, jnp.maximum(t1, t2))
+            t = jnp.where((tf >= tn) & (tf >= 0) & valid[:, None, :],
+                          jnp.where(tn >= 0, tn, tf), INF)  # (C, n, K)
+
+            def pick(a, b):
+                (ta, ia), (tb, ib) = a, b
+                first = ta <= tb
+                return jnp.where(first, ta, tb), jnp.where(first, ia, ib)
+
+            gid = jnp.broadcast_to(ids[:, None, :], t.shape)
+            best_t, best_id = jax.lax.reduce((t, gid), (INF, jnp.int32(-1)), pick, (2,))
+        flat_t, flat_id = best_t.reshape(-1), best_id.reshape(-1)
+        if self.rest is not None:
+            world = jnp.stack([dx, dy, jnp.broadcast_to(dz, dx.shape)], -1).reshape(-1, 3)
+            t_rest, id_rest = self.rest.distance(xpos, xmat, origin, world)
+            closer = t_rest < flat_t
+            flat_t = jnp.where(closer, t_rest, flat_t)
+            flat_id = jnp.where(closer, id_rest, flat_id)
+        inv = jnp.asarray(self.inverse)
+        return flat_t[inv], flat_id[inv], overflow

@@ -6,8 +6,10 @@ its ray caster's distances alone and with `vmap(mjx.ray)` over the same rays, pr
 
 Per (scene, size, envs): `frames` runs `--steps` frames per env inside one jitted fori_loop,
 each frame from a new heading (so XLA cannot hoist the work), from random free poses of the
-scene; "camera" is `FisheyeCamera.render` (today's caster plus colour and shading, the
-reference path), "caster" its distances alone (`RayCaster.distance`), "mjx.ray" `mjx.ray`
+scene; "camera" is `FisheyeCamera.render` on the reference path (`RayCaster`, every ray against
+every geom, plus colour and shading), "caster" its distances alone (`RayCaster.distance`),
+"camera_culled" the default camera (`envs.raycast.CulledCaster`: per-frame culling of the
+upright boxes), "culled_caster" its distances alone, "mjx.ray" `mjx.ray`
 vmapped over the same rays and envs against the whole model with the robot's body excluded (MJX
 cannot restrict a ray to a geom subset; it tests the robot-free geoms plus the robot's, which
 are excluded). mjx.ray materialises rays x geoms per env, so it runs only up to
@@ -54,8 +56,9 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
           mjx_ray: bool) -> list[dict]:
     from mujoco import mjx
 
-    env = envs.make(scene, image_height=height, image_width=width)
+    env = envs.make(scene, image_height=height, image_width=width, camera_culling=False)
     cam, off = env.camera, env.camera_offset
+    culled = envs.make(scene, image_height=height, image_width=width).camera
     data = jax.jit(env.reset)(jax.random.PRNGKey(0)).data  # the scene's geoms (movers at start)
     xpos, xmat = data.geom_xpos, data.geom_xmat
     p = poses(env, n)
@@ -76,6 +79,10 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
         "caster": lambda pos, yaw: jnp.where(jnp.isfinite(d := cam.caster.distance(
             xpos, xmat, pos, rotate_yaw(dirs0, yaw))[0]), d, 0.0),
     }
+    if culled.culled is not None:  # images of at least CulledCaster.MIN_RAYS pixels
+        methods["camera_culled"] = lambda pos, yaw: culled.render(xpos, xmat, pos, yaw)
+        methods["culled_caster"] = lambda pos, yaw: jnp.where(jnp.isfinite(
+            d := culled.culled.distance(xpos, xmat, pos, None, yaw)[0]), d, 0.0)
     if mjx_ray:
         robot = int(env.geometry.robot_body)
 

@@ -1,6 +1,7 @@
 """The JAX ray caster against C MuJoCo's mj_ray on every registered scene."""
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -75,3 +76,49 @@ def test_rejects_unsupported_geoms():
         '<mujoco><worldbody><geom type="cylinder" size="0.1 0.2"/></worldbody></mujoco>')
     with pytest.raises(ValueError, match="CYLINDER"):
         RayCaster(model, [0])
+
+
+@pytest.mark.parametrize("scene", envs.registered())
+def test_culled_camera_matches_mj_ray(scene):
+    """The camera's culling caster (envs.raycast.CulledCaster) at 64 x 80 from random free
+    poses at the mount height against C MuJoCo's mj_ray: >= 99.5 % of pixels hit the same geom
+    (or both miss), and where the geom is the same the distance is within 1e-3 m."""
+    from envs.camera import rotate_yaw
+
+    env = envs.make(scene, image_height=64, image_width=80)
+    cam, geo, model = env.camera, env.geometry, env.mj_model
+    assert cam.culled is not None and cam.culled.culled_ids.size > 0
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    rng = np.random.default_rng(1)
+    free = geo.free_points(0.47)
+    n = 12
+    xy = free[rng.integers(0, len(free), n)]
+    yaw = rng.uniform(-np.pi, np.pi, n).astype(np.float32)
+    z = float(env.camera_offset[2])
+    origins = np.concatenate([xy, np.full((n, 1), z)], 1).astype(np.float32)
+    xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
+    ours_t, ours_id = map(np.asarray, jax.jit(jax.vmap(
+        lambda o, y: cam.culled.distance(xpos, xmat, o, None, y)))(origins, yaw))
+    ref_t, ref_id = map(np.asarray, jax.jit(jax.vmap(lambda o, y: cam.caster.distance(
+        xpos, xmat, o, rotate_yaw(jnp.asarray(cam.directions), y))))(origins, yaw))
+    nray = cam.directions.shape[0]
+    agree = []
+    for k in range(n):
+        dirs = np.asarray(rotate_yaw(jnp.asarray(cam.directions), yaw[k]), np.float64)
+        gid = np.zeros(nray, np.int32)
+        dist = np.zeros(nray)
+        mujoco.mj_multiRay(model, data, origins[k].astype(np.float64), dirs.reshape(-1), None, 1,
+                           geo.robot_body, gid, dist, None, nray, mujoco.mjMAXVAL)
+        missed = gid < 0
+        same = (ours_id[k] == gid) & ~missed
+        # where the hit geom is the same, the distance is; a miss is a miss
+        np.testing.assert_allclose(ours_t[k][same], dist[same], atol=1e-3)
+        agree.append(same | (missed & np.isinf(ours_t[k])))
+    assert np.mean(agree) >= 0.995, np.mean(agree)
+    # against the brute-force reference path (which drops nothing): ties on shared faces and
+    # the cells whose candidate lists overflowed are all that differ
+    assert np.mean(ours_id == ref_id) >= 0.995
+    same = ours_id == ref_id
+    np.testing.assert_allclose(ours_t[same & np.isfinite(ref_t)], ref_t[same & np.isfinite(ref_t)],
+                               atol=1e-3)
