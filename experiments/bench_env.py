@@ -2,6 +2,7 @@
 
     python experiments/bench_env.py --scene office --num-envs 1,16 --steps 50
     python experiments/bench_env.py --scene office --num-envs 1,256,1024,4096   # on a GPU
+        [--reference-camera]   # also the camera's brute-force reference path
 
 Each measurement runs `--steps` auto-reset steps of N environments inside one jitted
 `lax.scan` (random actions), after a warm-up call, and reports the median of `--repeats` timed
@@ -38,9 +39,9 @@ def _timed(fn, *args, repeats):
 
 
 def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int, repeats: int,
-          noise: str):
+          noise: str, culling: bool = True):
     env = envs.AutoReset(envs.make(scene, render=render, image_height=height,
-                                   image_width=width, noise=noise))
+                                   image_width=width, noise=noise, camera_culling=culling))
     reset = jax.jit(jax.vmap(env.reset))
 
     def rollout(state, key):
@@ -60,7 +61,8 @@ def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int,
     compiled = roll.lower(state, jax.random.PRNGKey(1)).compile()
     t_compile = time.perf_counter() - t0
     t_run, (state, _) = _timed(compiled, state, jax.random.PRNGKey(1), repeats=repeats)
-    row = dict(scene=scene, num_envs=n, render=render, height=height, width=width,
+    culled = render and env.env.camera.culled is not None
+    row = dict(scene=scene, num_envs=n, render=render, culled=culled, height=height, width=width,
                steps=steps, seconds=t_run, steps_per_s=n * steps / t_run,
                compile_rollout_s=t_compile, compile_reset_s=t_reset_compile,
                device=str(jax.devices()[0].device_kind), backend=jax.default_backend())
@@ -93,19 +95,25 @@ def main(argv=None):
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--noise", default="high")
     p.add_argument("--no-render-only", action="store_true", help="skip the rendering runs")
+    p.add_argument("--reference-camera", action="store_true",
+                   help="also time the camera's reference path (camera_culling=False)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []
     for n in [int(x) for x in args.num_envs.split(",")]:
-        for render in ([False] if args.no_render_only else [True, False]):
+        cases = [(False, True)] if args.no_render_only else [(True, True), (False, True)]
+        if args.reference_camera and not args.no_render_only:
+            cases.insert(1, (True, False))
+        for render, culling in cases:
             row = bench(args.scene, n, args.steps, render, args.height, args.width,
-                        args.repeats, args.noise)
+                        args.repeats, args.noise, culling)
             rows.append(row)
             print(json.dumps(row), flush=True)
     print("\n| scene | envs | camera | env steps/s | compile rollout (s) | render share |")
     print("|---|---|---|---|---|---|")
     for r in rows:
-        cam = f"{r['height']}x{r['width']}" if r["render"] else "off"
+        cam = (f"{r['height']}x{r['width']}" + (" culled" if r.get("culled") else " reference")
+               if r["render"] else "off")
         share = f"{r['render_share']:.0%}" if "render_share" in r else "-"
         print(f"| {r['scene']} | {r['num_envs']} | {cam} | {r['steps_per_s']:,.0f} | "
               f"{r['compile_rollout_s']:.1f} | {share} |")
