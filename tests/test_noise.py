@@ -67,6 +67,23 @@ def test_pixel_noise():
     assert np.all(np.asarray(noise.add_pixel_noise(jax.random.PRNGKey(0), img, 0.0)) == 100)
 
 
+def test_pixel_noise_sampler_is_standard_normal():
+    """The Box-Muller sampler behind the pixel noise against SciPy's normal: KS test, moments,
+    no correlation between the two halves of a pair or between neighbours; odd sizes work."""
+    from scipy import stats
+
+    z = np.asarray(noise.standard_normal_pairs(jax.random.PRNGKey(3), (301, 333))).ravel()
+    assert z.shape == (301 * 333,) and np.all(np.isfinite(z))
+    assert stats.kstest(z, "norm").pvalue > 1e-3
+    assert abs(z.mean()) < 0.01 and abs(z.std() - 1.0) < 0.01
+    assert abs(stats.kurtosis(z)) < 0.05
+    half = z.size // 2
+    assert abs(np.corrcoef(z[:half], z[half:2 * half])[0, 1]) < 0.01  # cos and sin halves
+    assert abs(np.corrcoef(z[:-1], z[1:])[0, 1]) < 0.01
+    other = np.asarray(noise.standard_normal_pairs(jax.random.PRNGKey(4), (301, 333))).ravel()
+    assert abs(np.corrcoef(z, other)[0, 1]) < 0.01
+
+
 def test_bad_ranges():
     with pytest.raises(ValueError, match="bias_min"):
         noise.NoiseRange(1.0, 0.0, 0.1, 0.1)
