@@ -1,0 +1,95 @@
+"""The deployed step (issue 12): the act function at batch 1, compiled ahead of time.
+
+    python experiments/bench_act.py [--algos eirm,sac] [--height 128 --width 160]
+        [--encoder-dtype float32,bfloat16] [--calls 500] [--json out.json]
+
+One observation (the three stacked frames and the noisy state) goes through the encoder, the
+actor and, for the eirm family, the world-model ensemble's monitor over the shield's K
+candidates and the shield's choice: `Trainer.act` with `deterministic=True`, as the test command
+and a robot run it. The networks are the paper's (Table II: the GPU preset's sizes), freshly
+initialised: latency does not depend on the weights. `jax.jit(...).lower(...).compile()` first,
+then the median of `--calls` timed calls, each blocked until its action is ready. The paper's
+figure is 2.85 ms per step on its robot computer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from eirm_jax.config import GPU_PRESET, TrainConfig, resolve  # noqa: E402
+from eirm_jax.trainer import Trainer  # noqa: E402
+
+
+def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
+          scene: str = "office") -> dict:
+    net = {k: GPU_PRESET[k] for k in ("channels", "latent_size", "hidden_sizes", "model_hidden",
+                                      "kernel_size")}
+    cfg, _ = resolve(TrainConfig(scene=scene, algo=algo, num_envs=1, image_height=height,
+                                 image_width=width, encoder_dtype=encoder_dtype,
+                                 buffer_size=64, batch_size=8, out="/tmp/bench_act", **net),
+                     jax.default_backend())
+    trainer = Trainer(cfg)
+    k_env, k_net, k_model = jax.random.split(jax.random.PRNGKey(0), 3)
+    state = jax.jit(trainer.reset_envs)(jax.random.split(k_env, 1))
+    obs, noise_model = state.obs, state.info["noise_model"]
+    params = trainer.nets.init(k_net, obs["image"], obs["state"], cfg.init_alpha)
+    model = (trainer.model.init_train_state(k_model).params if trainer.model is not None
+             else None)
+
+    def act(p, m, o, n, k):
+        return trainer.act(p, m, o, k, deterministic=True, noise_model=n)[0]
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(act).lower(params, model, obs, noise_model, jax.random.PRNGKey(0)).compile()
+    compile_s = time.perf_counter() - t0
+    keys = [jax.random.PRNGKey(i) for i in range(calls)]
+    jax.block_until_ready(compiled(params, model, obs, noise_model, keys[0]))
+    lat = []
+    for k in keys:
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(params, model, obs, noise_model, k))
+        lat.append(time.perf_counter() - t0)
+    return dict(algo=algo, height=height, width=width, encoder_dtype=encoder_dtype,
+                shield=bool(cfg.shield), shield_candidates=cfg.shield_candidates if cfg.shield
+                else 0, act_ms_median=1e3 * statistics.median(lat),
+                act_ms_p90=1e3 * sorted(lat)[int(0.9 * len(lat))], compile_s=compile_s,
+                calls=calls, device=str(jax.devices()[0].device_kind),
+                backend=jax.default_backend())
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--algos", default="eirm,sac")
+    p.add_argument("--height", type=int, default=128)
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--encoder-dtype", default="float32,bfloat16")
+    p.add_argument("--calls", type=int, default=500)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    rows = []
+    for algo in args.algos.split(","):
+        for dtype in args.encoder_dtype.split(","):
+            rows.append(bench(algo, args.height, args.width, dtype, args.calls))
+            print(json.dumps(rows[-1]), flush=True)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(rows, f, indent=1)
+    print("\n| algo | image | encoder | shield (K) | act median | act p90 | paper |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['algo']} | {r['height']}x{r['width']} | {r['encoder_dtype']} | "
+              f"{r['shield_candidates'] or 'off'} | {r['act_ms_median']:.2f} ms | "
+              f"{r['act_ms_p90']:.2f} ms | 2.85 ms |")
+    print(f"device: {rows[0]['device']} ({rows[0]['backend']})")
+
+
+if __name__ == "__main__":
+    main()
