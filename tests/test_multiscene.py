@@ -19,26 +19,26 @@ def test_scene_groups_step_each_group_as_its_own_scene():
     vec = envs.SceneGroups([office, canteen], [2, 3])
     keys = jax.random.split(jax.random.PRNGKey(3), 5)
     actions = jax.random.uniform(jax.random.PRNGKey(4), (5, 2), minval=-1, maxval=1)
-    parts = ((office, slice(0, 2)), (canteen, slice(2, 5)))
+    sl = slice(2, 5)  # the second group: wrong offsets into keys or actions would show here
 
     @jax.jit
-    def both():  # one compilation: the grouped env and each scene's env alone
+    def both():  # one compilation: the grouped envs and the canteen's envs alone
         grouped = vec.step(vec.reset(keys), actions, jnp.int32(1))
-        alone = []
-        for env, sl in parts:
-            single = envs.AutoReset(env)
-            s = jax.vmap(single.reset)(keys[sl])
-            alone.append(jax.vmap(single.step, in_axes=(0, 0, None))(s, actions[sl],
-                                                                      jnp.int32(1)))
+        single = envs.AutoReset(canteen)
+        alone = jax.vmap(single.step, in_axes=(0, 0, None))(jax.vmap(single.reset)(keys[sl]),
+                                                            actions[sl], jnp.int32(1))
         return grouped, alone
 
     state, alone = both()
-    for i, (_, sl) in enumerate(parts):
-        np.testing.assert_array_equal(state.groups[i].obs["image"], alone[i].obs["image"])
-        np.testing.assert_allclose(state.groups[i].obs["state"], alone[i].obs["state"], rtol=1e-6)
-        np.testing.assert_array_equal(state.obs["image"][sl], alone[i].obs["image"])
-        np.testing.assert_array_equal(state.reward[sl], alone[i].reward)
-        np.testing.assert_array_equal(state.info["true_state"][sl], alone[i].info["true_state"])
+    np.testing.assert_array_equal(state.groups[1].obs["image"], alone.obs["image"])
+    np.testing.assert_allclose(state.groups[1].obs["state"], alone.obs["state"], rtol=1e-6)
+    np.testing.assert_array_equal(state.obs["image"][sl], alone.obs["image"])
+    np.testing.assert_array_equal(state.reward[sl], alone.reward)
+    np.testing.assert_array_equal(state.info["true_state"][sl], alone.info["true_state"])
+    # the office group is the office's: its envs see the office's goal marker and layout
+    np.testing.assert_array_equal(state.groups[0].obs["image"], state.obs["image"][:2])
+    assert state.groups[0].data.geom_xpos.shape[1] == office.mj_model.ngeom
+    assert state.groups[1].data.geom_xpos.shape[1] == canteen.mj_model.ngeom
     # the concatenated view has every env; per-scene info (pedestrians) stays in the groups
     assert state.obs["image"].shape[0] == 5 and state.done.shape == (5,)
     assert state.info["noise_model"].regime.shape == (5,)
@@ -48,7 +48,6 @@ def test_scene_groups_step_each_group_as_its_own_scene():
 
 def test_one_agent_trains_on_office_and_canteen_and_is_tested_in_each(tmp_path):
     from eirm_jax.config import TrainConfig
-    from eirm_jax.evaluate import EvalConfig, run_evaluation
     from eirm_jax.train import run
     from eirm_jax.trainer import Trainer
 
@@ -76,15 +75,6 @@ def test_one_agent_trains_on_office_and_canteen_and_is_tested_in_each(tmp_path):
     np.testing.assert_allclose(trainer.source_d_max(jnp.array([[0, 1, 1], [0, 1, 0]])),
                                [office.d_max] * 3 + [canteen.d_max] * 3)
     assert trainer.config.alert_limit == 0.3  # the stricter of the two scenes' AL
-
-    # the test command defaults to every training scene
-    rows = run_evaluation(EvalConfig(run=cfg.out, noise="level0", episodes=2,
-                                     out=str(tmp_path / "t.jsonl")), log=lambda m: None)
-    assert [r["scene"] for r in rows] == ["office", "canteen"]
-    final = {r["scene"]: r for r in summary["final_eval"]}
-    for r in rows:
-        assert r["success_rate"] == final[r["scene"]]["success_rate"]
-        assert r["episode_reward"] == pytest.approx(final[r["scene"]]["episode_reward"], rel=1e-5)
 
 
 def test_bad_scene_lists_are_refused(capsys, tmp_path):

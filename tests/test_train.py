@@ -298,14 +298,15 @@ def test_checkpoint_without_buffers_is_evaluable_not_resumable(open_scene, learn
     from eirm_jax.train import main
 
     out = tmp_path / "run"
-    common = dict(algo="eirm", eval_episodes=4, eval_noise="level0", out=str(out))
+    # 32 episodes: the learned fixture's test program, so it comes from the compilation cache
+    common = dict(algo="eirm", eval_episodes=32, eval_noise="level0", out=str(out))
     assert main(_cli_args(total_steps=CHUNK_STEPS, checkpoint_buffers=False, **common)) == 0
     capsys.readouterr()
     assert main(_cli_args(total_steps=2 * CHUNK_STEPS, resume=True, **common)) == 2
     err = capsys.readouterr().err
     assert "can be evaluated, not resumed" in err and err.count("\n") == 1
     final = json.loads((out / "eval.jsonl").read_text().splitlines()[-1])
-    assert evaluate.main(["--run", str(out), "--noise", "level0", "--episodes", "4"]) == 0
+    assert evaluate.main(["--run", str(out), "--noise", "level0", "--episodes", "32"]) == 0
     row = json.loads((out / "test.jsonl").read_text().splitlines()[0])
     assert row["success_rate"] == final["success_rate"]
     assert row["episode_reward"] == pytest.approx(final["episode_reward"], rel=1e-5)
