@@ -44,8 +44,9 @@ def make_episodes(env, episodes: int, act, init_carry=None, record: bool = False
     """The jitted test loop for any controller: `run(params, rng, regime) -> (totals, traces)`.
 
     `act(params, carry, obs, noise_model, key) -> (action (E, 2), carry, info)` decides for the
-    `episodes` envs at once (`info` may hold the monitor's "report"); `init_carry(episodes)` is
-    the controller's per-episode memory at reset (None: none). `traces` holds the true and the
+    `episodes` envs at once (`info` may hold the monitor's "report"); `init_carry(episodes,
+    obs)` is the controller's per-episode memory from the episodes' first observations (None:
+    none). `traces` holds the true and the
     received (noisy) positions and the live mask per step; with `record`, also the newest camera
     frame, the protection level and the alert of each step (for videos)."""
     steps = env.config.max_steps
@@ -54,7 +55,7 @@ def make_episodes(env, episodes: int, act, init_carry=None, record: bool = False
         k_reset, k_run = jax.random.split(rng)
         state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes),
                                                        regime)
-        carry = init_carry(episodes) if init_carry is not None else ()
+        carry = init_carry(episodes, state.obs) if init_carry is not None else ()
 
         def body(loop, k):
             state, carry, alive, totals = loop

@@ -20,17 +20,23 @@ plans (turning in place, arcs, straight lines) are scored at every decision. The
 the best plan found runs (receding horizon); the sampling distribution is warm-started from the
 previous plan shifted by one step.
 
-Cost: distance to the goal summed over the horizon plus a terminal weight, a heading term
-1 - cos(bearing of the goal) (without it a goal behind the robot is a local minimum: turning in
-place does not change the distance), and control effort.
+Cost: the goal-tracking error summed over the horizon plus a terminal weight, a heading term,
+and control effort. The tracking error is, by default (`route=True`), the cost-to-go along a
+route: a shortest-path field over a 0.1 m grid of the scene's static map (`RouteMap`, computed
+once per episode for its goal), read at the predicted poses placed by the robot's noisy
+odometry; the heading term is 1 - cos of the angle to the field's descent direction. This is
+the usual pairing of a local MPC-CBF with a global planner, and it gives the controller the
+static map, which the learners do not have (NOTES.md). With `route=False` the error is the
+straight-line distance and the heading term faces the goal (without it a goal behind the robot
+is a local minimum: turning in place does not change the distance); a short horizon then stalls
+behind desks and in pockets the robot cannot turn out of (it cannot reverse).
 
 h(s) is the clearance of the chassis rectangle at the predicted pose ("box": the smallest
 distance from the rectangle to the sensed obstacle points, minus a safety margin), or of its
 circumscribed circle ("circle").
 
-Known limit (BENCHMARKS.md): a short-horizon planner with no map gets stuck behind the office's
-desk legs and in pockets it cannot turn out of (the robot cannot reverse): most failures are
-time-outs, not collisions.
+Measured (BENCHMARKS.md): office level 0, 32 episodes, SR 0.53 without the route, 0.94 with it
+(margin 0.05 m), no collisions either way.
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from eirm_jax.errors import invalid
@@ -59,8 +66,9 @@ class MPCCBFConfig:
     """Sequences the distribution is refitted to."""
     mu: float = 0.3
     """CBF decay rate: h(s_{k+1}) >= (1 - mu) h(s_k), 0 < mu <= 1."""
-    margin: float = 0.1
-    """Safety margin (m) subtracted from the clearance in h."""
+    margin: float = 0.05
+    """Safety margin (m) subtracted from the clearance in h (0.1 left a robot that starts
+    close to a desk unable to move: SR 0.81 against 0.94 on 32 office episodes)."""
     footprint: str = "box"
     """The robot's shape in h: "circle", the chassis rectangle's circumscribed circle (turning
     in place never changes h, so a robot that stopped can always turn away: no corner
@@ -77,6 +85,21 @@ class MPCCBFConfig:
     """Cost per unit of barrier violation (and per step with h < 0)."""
     init_std: float = 0.6
     """Initial std of the sampling distribution (normalised controls)."""
+    route: bool = True
+    """Track the goal along a route: the goal-tracking error is the cost-to-go over a grid of
+    the scene's static map (obstacles inflated by the chassis half-width and `route_margin`),
+    computed once per episode for its goal, at the robot's noisy odometry pose; the heading term
+    follows the route's descent direction. False: the straight-line distance (no map; a short
+    horizon then stalls behind obstacles)."""
+    route_spacing: float = 0.1
+    """Grid spacing of the route map (m)."""
+    route_margin: float = 0.04
+    """Clearance beyond the chassis half-width that a free route cell needs (m)."""
+    route_tight_cost: float = 20.0
+    """Cost per metre, relative to a free cell's, of a tight cell: one whose clearance is
+    below the free one's but at least the chassis half-width less `route_margin`. Tight
+    cells keep narrow passages (where the grid's inflation would close them) on the map at a
+    price; cells with less clearance are blocked."""
 
     def __post_init__(self):
         for f in ("horizon", "samples", "iterations", "elites"):
@@ -91,17 +114,92 @@ class MPCCBFConfig:
             raise invalid("footprint", self.footprint, "circle or box")
         if not 0 < self.mu <= 1:
             raise invalid("mu", self.mu, "0 < mu <= 1")
+        if not self.route_spacing > 0:
+            raise invalid("route_spacing", self.route_spacing, "> 0")
+        if not self.route_tight_cost >= 1:
+            raise invalid("route_tight_cost", self.route_tight_cost, ">= 1")
         for f in ("margin", "goal_weight", "terminal_weight", "heading_weight", "effort_weight",
-                  "barrier_penalty", "init_std"):
+                  "barrier_penalty", "init_std", "route_margin"):
             if not getattr(self, f) >= 0:
                 raise invalid(f, getattr(self, f), ">= 0")
 
 
 @struct.dataclass
 class PlanState:
-    """The warm start carried between decisions of one episode."""
+    """The warm start carried between decisions of one episode, and its route map."""
 
     mean: jax.Array  # (H, 2) the previous plan, shifted
+    cost_to_go: jax.Array  # (nx, ny) metres to the episode's goal over the route grid; (1, 1)
+    # zeros without a route
+
+
+class RouteMap:
+    """A grid over the scene's static obstacles and the cost-to-go to a goal on it.
+
+    Free cells are those whose centre is at least `radius` from every static footprint
+    (`envs.scene.SceneGeometry.clearance`), tight ones at least `tight_radius` (entering one
+    costs `tight_cost` per metre), the rest are blocked. The cost-to-go is the 8-connected
+    shortest path length from the goal's cell (a step costs its length times the entered
+    cell's factor), by repeated relaxation (a fixed number of sweeps, enough for any path on
+    the grid), so it has no local minimum but the goal; blocked and cut-off cells take the
+    largest finite value plus a penalty, so a predicted pose inside an obstacle costs more than
+    any reachable one. `lookup` interpolates it bilinearly at world points."""
+
+    def __init__(self, geometry, radius: float, spacing: float, tight_radius=None,
+                 tight_cost: float = 1.0):
+        x0, x1, y0, y1 = geometry.bounds
+        self.spacing = float(spacing)
+        self.origin = np.array([x0, y0], np.float32)
+        self.shape = (int(np.ceil((x1 - x0) / spacing)), int(np.ceil((y1 - y0) / spacing)))
+        xs = x0 + (np.arange(self.shape[0]) + 0.5) * spacing
+        ys = y0 + (np.arange(self.shape[1]) + 0.5) * spacing
+        grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+        clearance = geometry.clearance(grid).reshape(self.shape)
+        tight = radius if tight_radius is None else min(tight_radius, radius)
+        self.free = clearance >= tight  # traversable
+        self.factor = np.where(clearance >= radius, 1.0, tight_cost).astype(np.float32)
+        self.sweeps = 2 * (self.shape[0] + self.shape[1])
+
+    def cell(self, point):
+        ij = jnp.floor((point - self.origin) / self.spacing).astype(jnp.int32)
+        return jnp.clip(ij, 0, jnp.array(self.shape) - 1)
+
+    def cost_to_go(self, goal: jax.Array) -> jax.Array:
+        """(nx, ny) path length (m) from each cell to the goal (world (2,))."""
+        big = np.float32(1e6)
+        free = jnp.asarray(self.free)
+        i, j = self.cell(goal)
+        seed = jnp.full(self.shape, big).at[i, j].set(0.0)
+        free = free.at[i, j].set(True)  # the goal's own cell, whatever its clearance
+        s = self.spacing
+        steps = [(di, dj, s * float(np.hypot(di, dj))) for di in (-1, 0, 1) for dj in (-1, 0, 1)
+                 if (di, dj) != (0, 0)]
+
+        factor = jnp.asarray(self.factor)
+
+        def sweep(_, d):
+            padded = jnp.pad(d, 1, constant_values=big)
+            best = d
+            for di, dj, c in steps:
+                nb = jax.lax.dynamic_slice(padded, (1 + di, 1 + dj), self.shape)
+                best = jnp.minimum(best, nb + c * factor)
+            return jnp.where(free, best, big)
+
+        d = jax.lax.fori_loop(0, self.sweeps, sweep, seed)
+        reachable = d < big
+        top = jnp.max(jnp.where(reachable, d, 0.0))
+        return jnp.where(reachable, d, top + 2.0)
+
+    def lookup(self, field: jax.Array, points: jax.Array) -> jax.Array:
+        """Bilinear interpolation of `field` at world points (..., 2)."""
+        u = (points - self.origin) / self.spacing - 0.5
+        u = jnp.clip(u, 0.0, jnp.array(self.shape, jnp.float32) - 1.001)
+        i0 = jnp.floor(u).astype(jnp.int32)
+        f = u - i0
+        i, j = i0[..., 0], i0[..., 1]
+        fx, fy = f[..., 0], f[..., 1]
+        return ((1 - fx) * (1 - fy) * field[i, j] + fx * (1 - fy) * field[i + 1, j]
+                + (1 - fx) * fy * field[i, j + 1] + fx * fy * field[i + 1, j + 1])
 
 
 def box_distance(points, half_length: float, half_width: float):
@@ -126,9 +224,34 @@ class MPCCBF:
         self.max_range = rf.max_range
         self.mount = jnp.asarray(env.rangefinder_offset[:2])
         self.dd, self.dphi = state_indices("goal_distance", "goal_heading")
+        self.px, self.py, self.hc, self.hs = state_indices("position_x", "position_y",
+                                                           "heading_cos", "heading_sin")
+        self.route = (RouteMap(env.geometry, self.half_width + config.route_margin,
+                               config.route_spacing, self.half_width - config.route_margin,
+                               config.route_tight_cost) if config.route else None)
 
-    def init(self) -> PlanState:
-        return PlanState(mean=jnp.zeros((self.config.horizon, 2)))
+    def _pose_and_goal(self, state):
+        """The noisy odometry pose (x, y, heading) and the goal in the body frame and the world
+        (the goal features are relative to the noisy position, so the world goal is exact)."""
+        d = state[self.dd] * self.d_max
+        phi = state[self.dphi] * jnp.pi
+        goal = d * jnp.stack([jnp.cos(phi), jnp.sin(phi)])
+        heading = jnp.arctan2(state[self.hs], state[self.hc])
+        position = jnp.stack([state[self.px], state[self.py]])
+        c, s = jnp.cos(heading), jnp.sin(heading)
+        world_goal = position + jnp.stack([c * goal[0] - s * goal[1], s * goal[0] + c * goal[1]])
+        return position, heading, goal, world_goal
+
+    def init(self, state=None) -> PlanState:
+        """The plan of a new episode; with a route, `state` (the episode's first noisy state)
+        gives the goal the cost-to-go is computed for."""
+        mean = jnp.zeros((self.config.horizon, 2))
+        if self.route is None:
+            return PlanState(mean=mean, cost_to_go=jnp.zeros((1, 1)))
+        if state is None:
+            raise ValueError("MPC-CBF with a route needs the episode's first state in init")
+        goal = self._pose_and_goal(state)[3]
+        return PlanState(mean=mean, cost_to_go=self.route.cost_to_go(goal))
 
     def _rollout(self, controls):
         """Poses (H, 3) in the current body frame from normalised controls (H, 2)."""
@@ -158,14 +281,24 @@ class MPCCBF:
         dist = jnp.where(valid[None], shape, jnp.inf)
         return jnp.minimum(jnp.min(dist, axis=1), self.max_range) - self.config.margin
 
-    def _cost(self, controls, goal, obstacles, valid):
+    def _cost(self, controls, goal, obstacles, valid, route=None):
+        """`route`: (cost-to-go field, noisy world position, heading, descent direction in the
+        body frame) when tracking along the route map."""
         c = self.config
         poses = self._rollout(controls)
-        dist = jnp.linalg.norm(poses[:, :2] - goal, axis=-1)
+        if route is None:
+            dist = jnp.linalg.norm(poses[:, :2] - goal, axis=-1)
+            # facing the goal: a goal behind the robot is a local minimum of distance alone
+            # (turning in place does not change it), which this term removes
+            bearing = jnp.arctan2(goal[1] - poses[:, 1], goal[0] - poses[:, 0]) - poses[:, 2]
+        else:
+            field, position, heading, descent = route
+            ch, sh = jnp.cos(heading), jnp.sin(heading)
+            world = position + jnp.stack([ch * poses[:, 0] - sh * poses[:, 1],
+                                          sh * poses[:, 0] + ch * poses[:, 1]], -1)
+            dist = self.route.lookup(field, world)
+            bearing = descent - poses[:, 2]  # along the route's steepest descent
         tracking = jnp.sum(dist) + c.terminal_weight * dist[-1]
-        # facing the goal: a goal behind the robot is a local minimum of distance alone (turning
-        # in place does not change it), which this term removes
-        bearing = jnp.arctan2(goal[1] - poses[:, 1], goal[0] - poses[:, 0]) - poses[:, 2]
         tracking = tracking + c.heading_weight * jnp.sum(1.0 - jnp.cos(bearing))
         effort = jnp.sum(controls ** 2)
         h = self._barrier(poses, obstacles, valid)
@@ -188,13 +321,22 @@ class MPCCBF:
         """One decision for one episode: (plan, noisy state (S,), ranges (num_rays,), key) ->
         (action in [-1, 1]^2, next plan)."""
         c = self.config
-        d = state[self.dd] * self.d_max
-        phi = state[self.dphi] * jnp.pi
-        goal = d * jnp.stack([jnp.cos(phi), jnp.sin(phi)])  # body frame, from noisy odometry
+        position, heading, goal, _ = self._pose_and_goal(state)  # from noisy odometry
         valid = ranges < self.max_range
         obstacles = self.mount + ranges[:, None] * jnp.stack(
             [jnp.cos(self.ray_angles), jnp.sin(self.ray_angles)], -1)
-        cost_fn = jax.vmap(lambda u: self._cost(u, goal, obstacles, valid))
+        route = None
+        if self.route is not None:
+            # the descent direction of the cost-to-go at the current pose (central differences
+            # over one grid cell), in the body frame
+            e = self.route.spacing
+            f = lambda p: self.route.lookup(plan.cost_to_go, p)  # noqa: E731
+            ex, ey = jnp.array([e, 0.0]), jnp.array([0.0, e])
+            grad = jnp.stack([f(position + ex) - f(position - ex),
+                              f(position + ey) - f(position - ey)])
+            descent = jnp.arctan2(-grad[1], -grad[0]) - heading
+            route = (plan.cost_to_go, position, heading, descent)
+        cost_fn = jax.vmap(lambda u: self._cost(u, goal, obstacles, valid, route))
 
         fixed = self.primitives()
 
@@ -215,7 +357,7 @@ class MPCCBF:
         (_, _, best, _), _ = jax.lax.scan(cem, (plan.mean, std, plan.mean, jnp.inf),
                                           jax.random.split(rng, c.iterations))
         shifted = jnp.concatenate([best[1:], best[-1:]], 0)
-        return best[0], PlanState(mean=shifted)
+        return best[0], plan.replace(mean=shifted)
 
 
 def make_policy(env, config: MPCCBFConfig = MPCCBFConfig()):
@@ -223,8 +365,13 @@ def make_policy(env, config: MPCCBFConfig = MPCCBFConfig()):
     batched over E episodes."""
     ctrl = MPCCBF(env, config)
 
-    def init(episodes: int) -> PlanState:
-        return jax.tree.map(lambda x: jnp.broadcast_to(x, (episodes,) + x.shape), ctrl.init())
+    def init(episodes: int, obs=None) -> PlanState:
+        """The episodes' first plans; with a route, from their first observations `obs`."""
+        if ctrl.route is None:
+            return jax.tree.map(lambda x: jnp.broadcast_to(x, (episodes,) + x.shape), ctrl.init())
+        if obs is None:
+            raise ValueError("MPC-CBF with a route needs the episodes' first observations")
+        return jax.vmap(ctrl.init)(obs["state"])
 
     def act(plans, obs, rng):
         keys = jax.random.split(rng, obs["state"].shape[0])
@@ -233,9 +380,4 @@ def make_policy(env, config: MPCCBFConfig = MPCCBFConfig()):
     return ctrl, init, act
 
 
-def reset_plans(plans: PlanState, fresh) -> PlanState:
-    """Zero the warm start of episodes that just started (`fresh` (E,) bool)."""
-    return plans.replace(mean=jnp.where(jnp.asarray(fresh)[:, None, None], 0.0, plans.mean))
-
-
-__all__ = ["MPCCBF", "MPCCBFConfig", "PlanState", "box_distance", "make_policy", "reset_plans"]
+__all__ = ["MPCCBF", "MPCCBFConfig", "PlanState", "RouteMap", "box_distance", "make_policy"]

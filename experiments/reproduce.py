@@ -262,7 +262,8 @@ def _measure_ct(plan: Plan, algo: str) -> float:
         state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 1),
                                                         jnp.int32(0))
         fn = jax.jit(lambda p, o, k: act(p, o, k)[0])
-        args = lambda i: (init(1), state.obs, jax.random.PRNGKey(i))  # noqa: E731
+        plans = init(1, state.obs)
+        args = lambda i: (plans, state.obs, jax.random.PRNGKey(i))  # noqa: E731
     else:
         from eirm_jax.checkpoint import load_config_json
         from eirm_jax.config import TrainConfig

@@ -15,7 +15,7 @@ from eirm_jax.mpc_cbf import MPCCBF, MPCCBFConfig, box_distance
 @pytest.fixture(scope="module")
 def ctrl():
     return MPCCBF(envs.make("office", render=False, image_height=4, image_width=4),
-                  MPCCBFConfig(horizon=8, samples=64, iterations=3, elites=8))
+                  MPCCBFConfig(horizon=8, samples=64, iterations=3, elites=8, route=False))
 
 
 def test_box_distance_matches_numpy():
@@ -113,6 +113,61 @@ def test_cbf_never_drives_a_boundary_state_inside(ctrl):
         assert float(h[1]) >= -1e-4, (case, float(h[1]), np.asarray(action))
         moved += float(action[0]) > -0.99  # cases where it drove on rather than stopped
     assert moved > 0  # not passed by a controller that only ever stands still
+
+
+def _dijkstra(free, goal_cell, spacing, factor):
+    """NumPy/heapq reference: 8-connected shortest path lengths to `goal_cell` over free cells,
+    a step costing its length times the entered cell's factor (the path runs goal to cell)."""
+    import heapq
+
+    nx, ny = free.shape
+    dist = np.full(free.shape, np.inf)
+    dist[goal_cell] = 0.0
+    heap = [(0.0, goal_cell)]
+    while heap:
+        d, (i, j) = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if (di or dj) and 0 <= a < nx and 0 <= b < ny and free[a, b]:
+                    nd = d + spacing * np.hypot(di, dj) * factor[a, b]
+                    if nd < dist[a, b] - 1e-9:
+                        dist[a, b] = nd
+                        heapq.heappush(heap, (nd, (a, b)))
+    return dist
+
+
+@pytest.mark.parametrize("scene", ["office", "maze"])
+def test_route_cost_to_go_is_the_shortest_path_and_has_no_local_minimum(scene):
+    from eirm_jax.mpc_cbf import RouteMap
+
+    env = envs.make(scene, render=False, image_height=4, image_width=4)
+    half = env.chassis_half[1]
+    route = RouteMap(env.geometry, half + 0.04, 0.2, half - 0.04, 5.0)
+    assert np.any(route.factor[route.free] > 1)  # some tight cells
+    goal = jnp.asarray(env.goal_points[len(env.goal_points) // 3])
+    field = np.asarray(jax.jit(route.cost_to_go)(goal))
+    free = route.free.copy()
+    gi, gj = (int(x) for x in route.cell(goal))
+    free[gi, gj] = True
+    ref = _dijkstra(free, (gi, gj), route.spacing, route.factor)
+    reach = np.isfinite(ref)
+    assert reach.sum() > 0.3 * free.sum()  # most of the free space is connected to the goal
+    np.testing.assert_allclose(field[reach], ref[reach], rtol=1e-5, atol=1e-4)
+    assert np.all(field[~reach] > field[reach].max())  # blocked or cut off: worse than any path
+    # no local minimum but the goal: every other reachable cell has a lower neighbour
+    padded = np.pad(field, 1, constant_values=np.inf)
+    nbr = np.min([padded[1 + di:1 + di + field.shape[0], 1 + dj:1 + dj + field.shape[1]]
+                  for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj], axis=0)
+    others = reach.copy()
+    others[gi, gj] = False
+    assert np.all(nbr[others] < field[others])
+    # bilinear lookup at cell centres returns the cell values
+    centres = route.origin + (np.argwhere(reach)[:50] + 0.5) * route.spacing
+    np.testing.assert_allclose(route.lookup(jnp.asarray(field), jnp.asarray(centres)),
+                               field[reach][:50], rtol=1e-5, atol=1e-4)
 
 
 def test_controller_cli_refuses_bad_input(capsys):
