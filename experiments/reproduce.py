@@ -88,6 +88,7 @@ class Plan:
     maze_episodes: int
     total_steps: int | None
     time_limit_s: float | None
+    checkpoint_buffers: bool = True
 
     @property
     def learners(self) -> tuple[str, ...]:
@@ -112,6 +113,9 @@ def parse(argv=None) -> Plan:
     ap.add_argument("--maze-episodes", type=int, default=None, help="maze episodes per level (20)")
     ap.add_argument("--total-steps", type=int, default=None, help="env steps per seed")
     ap.add_argument("--time-limit-s", type=float, default=None, help="per training run")
+    ap.add_argument("--no-checkpoint-buffers", dest="checkpoint_buffers", action="store_false",
+                    help="checkpoints without the replay (evaluable, small enough to travel; a "
+                         "run interrupted before its end then starts again instead of resuming)")
     a = ap.parse_args(argv)
     if a.scene not in envs.registered():
         refuse("scene", a.scene, ", ".join(envs.registered()))
@@ -134,22 +138,33 @@ def parse(argv=None) -> Plan:
             refuse(flag, v, "a positive integer")
     return Plan(a.scene, seeds, algos, ablations, pathlib.Path(a.out), a.smoke,
                 a.episodes or (2 if a.smoke else 100), a.maze_episodes or (2 if a.smoke else 20),
-                a.total_steps, a.time_limit_s)
+                a.total_steps, a.time_limit_s, a.checkpoint_buffers)
 
 
 # ----------------------------------------------------------------------------- stages
 def run_config(plan: Plan, algo: str):
     """The TrainConfig of one method's run: the stored one (resume=True) when its directory
-    holds checkpoints of an interrupted run, else a fresh one of the plan's size."""
+    holds checkpoints of an interrupted run, else a fresh one of the plan's size. An
+    interrupted run whose checkpoints left the replay out (--no-checkpoint-buffers) cannot
+    resume: its directory is moved aside (<run>.interrupted) and the run starts again."""
     from eirm_jax.config import TrainConfig
 
     d = plan.out / "runs" / f"{plan.scene}_{algo}"
     resume = (d / "checkpoints").is_dir() and any((d / "checkpoints").iterdir())
-    if resume:  # an interrupted run continues with the config it was started with
+    if resume:
         from eirm_jax.checkpoint import load_config_json
 
-        cfg = dataclasses.replace(TrainConfig.from_dict(load_config_json(d / "config.json")),
-                                  resume=True, out=str(d))
+        stored = TrainConfig.from_dict(load_config_json(d / "config.json"))
+        if not stored.checkpoint_buffers:  # its checkpoints cannot resume: start it again
+            aside = d.with_name(d.name + ".interrupted")
+            n = 1
+            while aside.exists():
+                n += 1
+                aside = d.with_name(f"{d.name}.interrupted{n}")
+            d.rename(aside)
+            resume = False
+    if resume:  # an interrupted run continues with the config it was started with
+        cfg = dataclasses.replace(stored, resume=True, out=str(d))
         if cfg.algo != algo or cfg.scene != plan.scene:
             raise ValueError(f"{d} holds a {cfg.algo} run on {cfg.scene}, not {algo} on "
                              f"{plan.scene}; move it away or choose another --out")
@@ -160,7 +175,8 @@ def run_config(plan: Plan, algo: str):
         kw["eval_episodes"] = plan.episodes
         cfg = TrainConfig(scene=plan.scene, algo=algo, seeds=",".join(map(str, plan.seeds)),
                           out=str(d), time_limit_s=plan.time_limit_s,
-                          eval_noise=",".join(LEVELS), **kw)
+                          eval_noise=",".join(LEVELS),
+                          checkpoint_buffers=plan.checkpoint_buffers, **kw)
     return cfg
 
 

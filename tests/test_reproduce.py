@@ -59,3 +59,15 @@ def test_reproduce_smoke_trains_resumes_tests_and_reuses(tmp_path):
                               "--out", str(tmp_path / "new")]), "smbpo")
     assert (fresh.algo, fresh.seed_list, fresh.resume, fresh.image_height) == (
         "smbpo", (0, 1), False, 8)
+
+    # without buffers, an interrupted run cannot resume: it is moved aside and starts again
+    light = parse(["--smoke", "--scene", "office", "--seeds", "0", "--no-checkpoint-buffers",
+                   "--out", str(tmp_path / "light")])
+    run = tmp_path / "light" / "runs" / "office_eirm"
+    stored = run_config(light, "eirm").to_json()
+    (run / "checkpoints" / "3").mkdir(parents=True)
+    (run / "config.json").write_text(stored)
+    again = run_config(light, "eirm")
+    assert not again.resume and not again.checkpoint_buffers
+    assert (tmp_path / "light" / "runs" / "office_eirm.interrupted" / "checkpoints").is_dir()
+    assert not run.exists()
