@@ -14,8 +14,9 @@ SIZE = dict(image_height=8, image_width=10)
 
 
 def test_scene_groups_step_each_group_as_its_own_scene():
-    office = envs.make("office", **SIZE)
-    canteen = envs.make("canteen", **SIZE)
+    # no camera here (the training test below renders): a smaller program to compile
+    office = envs.make("office", render=False, **SIZE)
+    canteen = envs.make("canteen", render=False, **SIZE)
     vec = envs.SceneGroups([office, canteen], [2, 3])
     keys = jax.random.split(jax.random.PRNGKey(3), 5)
     actions = jax.random.uniform(jax.random.PRNGKey(4), (5, 2), minval=-1, maxval=1)
@@ -30,17 +31,18 @@ def test_scene_groups_step_each_group_as_its_own_scene():
         return grouped, alone
 
     state, alone = both()
-    np.testing.assert_array_equal(state.groups[1].obs["image"], alone.obs["image"])
+    np.testing.assert_array_equal(state.groups[1].obs["ranges"], alone.obs["ranges"])
     np.testing.assert_allclose(state.groups[1].obs["state"], alone.obs["state"], rtol=1e-6)
-    np.testing.assert_array_equal(state.obs["image"][sl], alone.obs["image"])
+    np.testing.assert_array_equal(state.obs["ranges"][sl], alone.obs["ranges"])
+    np.testing.assert_array_equal(state.obs["state"][sl], state.groups[1].obs["state"])
     np.testing.assert_array_equal(state.reward[sl], alone.reward)
     np.testing.assert_array_equal(state.info["true_state"][sl], alone.info["true_state"])
-    # the office group is the office's: its envs see the office's goal marker and layout
-    np.testing.assert_array_equal(state.groups[0].obs["image"], state.obs["image"][:2])
+    # the office group is the office's
+    np.testing.assert_array_equal(state.groups[0].obs["ranges"], state.obs["ranges"][:2])
     assert state.groups[0].data.geom_xpos.shape[1] == office.mj_model.ngeom
     assert state.groups[1].data.geom_xpos.shape[1] == canteen.mj_model.ngeom
     # the concatenated view has every env; per-scene info (pedestrians) stays in the groups
-    assert state.obs["image"].shape[0] == 5 and state.done.shape == (5,)
+    assert state.obs["ranges"].shape[0] == 5 and state.done.shape == (5,)
     assert state.info["noise_model"].regime.shape == (5,)
     with pytest.raises(ValueError, match="one positive group size per scene"):
         envs.SceneGroups([office, canteen], [2])
