@@ -46,9 +46,9 @@ def make_episodes(env, episodes: int, act, init_carry=None, record: bool = False
     `act(params, carry, obs, noise_model, key) -> (action (E, 2), carry, info)` decides for the
     `episodes` envs at once (`info` may hold the monitor's "report"); `init_carry(episodes,
     obs)` is the controller's per-episode memory from the episodes' first observations (None:
-    none). `traces` holds the true and the
-    received (noisy) positions and the live mask per step; with `record`, also the newest camera
-    frame, the protection level and the alert of each step (for videos)."""
+    none). `traces` holds the true and the received (noisy) positions and the live mask per
+    step; with `record`, also the newest camera frame, the protection level and the alert of
+    each step (for videos)."""
     steps = env.config.max_steps
 
     def run(params, rng, regime):
@@ -109,8 +109,8 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
     `random_policy=True` plays uniformly random actions instead (the baseline of tests); it
     needs no camera, so its env does not render."""
     c = trainer.config
-    env = envs.make(scene or c.scene_list[0], image_height=c.image_height, image_width=c.image_width,
-                    noise=c.noise, render=not random_policy)
+    env = envs.make(scene or c.scene_list[0], image_height=c.image_height,
+                    image_width=c.image_width, noise=c.noise, render=not random_policy)
 
     def act(params, carry, obs, noise_model, k):
         if random_policy:
@@ -264,7 +264,8 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
         validate(config)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{cfg_path} is not a training config: {e}") from None
-    scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else list(config.scene_list)
+    scenes = (_names("scenes", ec.scenes, envs.registered()) if ec.scenes
+              else list(config.scene_list))
     if not ckpt_dir.is_dir():
         raise CheckpointError(f"--run={ec.run!r}: no checkpoints/ directory")
     trainer = Trainer(config)

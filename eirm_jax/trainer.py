@@ -106,13 +106,13 @@ class Trainer:
         self.num_envs = c.num_envs
         # one scene: a vmap of AutoReset over the envs; several: an env group per scene
         # (envs.SceneGroups), each its own vmap, as their MJX data differ in shape
+        sizes = [c.num_envs // len(self.scene_envs)] * len(self.scene_envs)
         self.env = envs.AutoReset(self.scene_envs[0])
-        self.vec = (None if len(self.scene_envs) == 1 else envs.SceneGroups(
-            self.scene_envs, [c.num_envs // len(self.scene_envs)] * len(self.scene_envs)))
+        self.vec = None if len(sizes) == 1 else envs.SceneGroups(self.scene_envs, sizes)
         self.base_env = self.scene_envs[0]  # what the scenes share: the task config, regimes
         # eq. 7's d_max of each env's scene, for the synthetic rollouts' reward and success
         self.env_d_max = np.repeat(np.array([e.d_max for e in self.scene_envs], np.float32),
-                                   c.num_envs // len(self.scene_envs))
+                                   sizes)
         self.state_size = envs.STATE_SIZE
         # several seeds are one vmapped program: their encoders run as a loop of plain
         # convolutions (eirm_jax.networks.unrolled_under_vmap), not as grouped ones

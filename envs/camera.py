@@ -74,7 +74,7 @@ class FisheyeCamera:
         """One frame (H, W, 3) float32 from a camera at `position` (3,) heading `yaw`."""
         dirs = rotate_yaw(jnp.asarray(self.directions), yaw)
         if self.culled is not None:  # the camera sits at its mount height: culling holds
-            t, g = self.culled.distance(xpos, xmat, position, None, yaw)
+            t, g = self.culled.distance(xpos, xmat, position, yaw)
             points = position + jnp.where(jnp.isfinite(t), t, 0.0)[:, None] * dirs
             hit = Hit(distance=t, geom=g, normal=self.caster.normal(xpos, xmat, points, g))
         else:

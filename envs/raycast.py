@@ -67,11 +67,13 @@ def _dirs_upright(xmat, ids, dirs):
 
 
 def _slab(size, o, d):
-    """Ray-box distance by the slab method; o (G,) per axis, d (R, G) or (R, 1) per axis."""
+    """Ray-box distance by the slab method; half sizes (..., 3) of G boxes ((G, 3), or any
+    shape broadcasting against the per-axis arrays), o (G,) per axis, d (R, G) or (R, 1) per
+    axis."""
     tn = -INF
     tf = INF
     for i in range(3):
-        s = size[:, i]
+        s = size[..., i]
         inv = 1.0 / jnp.where(jnp.abs(d[i]) < _EPS, _EPS, d[i])
         t1 = (-s - o[i]) * inv
         t2 = (s - o[i]) * inv
@@ -133,16 +135,19 @@ _TESTS = {GEOM_BOX: _slab, GEOM_CAPSULE: _capsule, GEOM_SPHERE: _sphere, GEOM_PL
 
 
 def _min_with_index(t, ids):
-    """One fused variadic reduction over the geom axis: (min distance, its geom id)."""
+    """One fused variadic reduction over the last (geom) axis: (min distance, its geom id).
+    `ids` broadcasts against `t`: (G,) geom ids for (R, G) or (R, 1) distances, or per-cell
+    candidate ids."""
 
     def pick(a, b):
         (ta, ia), (tb, ib) = a, b
         first = ta <= tb
         return jnp.where(first, ta, tb), jnp.where(first, ia, ib)
 
-    t = jnp.broadcast_to(t, (t.shape[0], ids.size))
-    idx = jnp.broadcast_to(jnp.asarray(ids, jnp.int32)[None, :], t.shape)
-    return jax.lax.reduce((t, idx), (INF, jnp.int32(-1)), pick, (1,))
+    ids = jnp.asarray(ids, jnp.int32)
+    shape = jnp.broadcast_shapes(t.shape, ids.shape)
+    t, idx = jnp.broadcast_to(t, shape), jnp.broadcast_to(ids, shape)
+    return jax.lax.reduce((t, idx), (INF, jnp.int32(-1)), pick, (len(shape) - 1,))
 
 
 def _upright_geoms(model: mujoco.MjModel, geom_ids: np.ndarray) -> np.ndarray:
@@ -371,8 +376,9 @@ class CulledCaster:
         overflow = jnp.sum(jnp.sum(hit, axis=1) > self.candidates)
         return idx, jnp.isfinite(neg), overflow
 
-    def distance(self, xpos, xmat, origin, dirs_unused, yaw) -> tuple[jax.Array, jax.Array]:
-        """Nearest hit of each camera ray (pixel order): (distance (R,), geom id (R,))."""
+    def distance(self, xpos, xmat, origin, yaw) -> tuple[jax.Array, jax.Array]:
+        """Nearest hit of each camera ray (pixel order) from a camera at `origin` heading
+        `yaw`: (distance (R,), geom id (R,))."""
         t, g, _ = self.distance_with_overflow(xpos, xmat, origin, yaw)
         return t, g
 
@@ -400,24 +406,8 @@ class CulledCaster:
             o = [x[:, None, :] for x in o]  # (C, 1, K)
             d = [dx[..., None] * rc[:, None] + dy[..., None] * rs[:, None],
                  dy[..., None] * rc[:, None] - dx[..., None] * rs[:, None], dz[..., None]]
-            tn, tf = -INF, INF
-            for i in range(3):
-                s = size[:, None, :, i]
-                inv = 1.0 / jnp.where(jnp.abs(d[i]) < _EPS, _EPS, d[i])
-                t1 = (-s - o[i]) * inv
-                t2 = (s - o[i]) * inv
-                tn = jnp.maximum(tn, jnp.minimum(t1, t2))
-                tf = jnp.minimum(tf, jnp.maximum(t1, t2))
-            t = jnp.where((tf >= tn) & (tf >= 0) & valid[:, None, :],
-                          jnp.where(tn >= 0, tn, tf), INF)  # (C, n, K)
-
-            def pick(a, b):
-                (ta, ia), (tb, ib) = a, b
-                first = ta <= tb
-                return jnp.where(first, ta, tb), jnp.where(first, ia, ib)
-
-            gid = jnp.broadcast_to(ids[:, None, :], t.shape)
-            best_t, best_id = jax.lax.reduce((t, gid), (INF, jnp.int32(-1)), pick, (2,))
+            t = jnp.where(valid[:, None, :], _slab(size[:, None], o, d), INF)  # (C, n, K)
+            best_t, best_id = _min_with_index(t, ids[:, None, :])
         flat_t, flat_id = best_t.reshape(-1), best_id.reshape(-1)
         if self.rest is not None:
             world = jnp.stack([dx, dy, jnp.broadcast_to(dz, dx.shape)], -1).reshape(-1, 3)

@@ -82,7 +82,7 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
     if culled.culled is not None:  # images of at least CulledCaster.MIN_RAYS pixels
         methods["camera_culled"] = lambda pos, yaw: culled.render(xpos, xmat, pos, yaw)
         methods["culled_caster"] = lambda pos, yaw: jnp.where(jnp.isfinite(
-            d := culled.culled.distance(xpos, xmat, pos, None, yaw)[0]), d, 0.0)
+            d := culled.culled.distance(xpos, xmat, pos, yaw)[0]), d, 0.0)
     if mjx_ray:
         robot = int(env.geometry.robot_body)
 

@@ -31,11 +31,8 @@ import time
 T0 = time.time()
 
 
-PACK: pathlib.Path | None = None  # --pack; default OUT.tar.gz
-
-
-def pack(out: pathlib.Path) -> None:
-    target = PACK or out.with_name(out.name + ".tar.gz")
+def pack(out: pathlib.Path, target: pathlib.Path) -> None:
+    """Every file under `out` but checkpoints into the tarball `target`, atomically."""
     tmp = target.with_name(target.name + ".tmp")
     with tarfile.open(tmp, "w:gz") as tar:
         for path in sorted(out.rglob("*")):
@@ -44,8 +41,8 @@ def pack(out: pathlib.Path) -> None:
     os.replace(tmp, target)
 
 
-def launch(cmds: dict[str, list[str]], out: pathlib.Path, env: dict, deadline: float,
-           suffix: str, pack_every_s: float = 60.0) -> dict[str, int]:
+def launch(cmds: dict[str, list[str]], out: pathlib.Path, target: pathlib.Path, env: dict,
+           deadline: float, suffix: str, pack_every_s: float = 60.0) -> dict[str, int]:
     procs = {}
     for name, cmd in cmds.items():
         log = open(out / f"{name}{suffix}.log", "w")
@@ -56,7 +53,7 @@ def launch(cmds: dict[str, list[str]], out: pathlib.Path, env: dict, deadline: f
     last_pack = time.time()
     while procs:
         if time.time() - last_pack > pack_every_s:  # a call cut short still brings back logs
-            pack(out)
+            pack(out, target)
             last_pack = time.time()
         for name, p in list(procs.items()):
             if p.poll() is not None:
@@ -97,9 +94,8 @@ def main(argv=None) -> int:
     ap.add_argument("--video-deadline-s", type=float, default=None,
                     help="when the video jobs are stopped (default: maze deadline + 60)")
     args = ap.parse_args(argv)
-    global PACK
-    PACK = pathlib.Path(args.pack) if args.pack else None
     out = pathlib.Path(args.out)
+    target = pathlib.Path(args.pack) if args.pack else out.with_name(out.name + ".tar.gz")
     out.mkdir(parents=True, exist_ok=True)
     jobs = dict(j.split("::", 1) for j in args.job)
     env = dict(os.environ, PYTHONUNBUFFERED="1",
@@ -107,15 +103,15 @@ def main(argv=None) -> int:
     train = {name: [sys.executable, "-m", "eirm_jax.train", *shlex.split(args.common),
                     *shlex.split(flags), "--out", str(out / name)]
              for name, flags in jobs.items()}
-    codes = launch(train, out, env, args.deadline_s, "")
-    pack(out)
+    codes = launch(train, out, target, env, args.deadline_s, "")
+    pack(out, target)
     if args.maze_episodes:
         tests = {name: [sys.executable, "-m", "eirm_jax.evaluate", "--run", str(out / name),
                         "--scenes", "maze", "--episodes", str(args.maze_episodes),
                         "--out", str(out / name / "maze.jsonl")]
                  for name, code in codes.items() if code == 0}
-        launch(tests, out, env, args.maze_deadline_s or args.deadline_s + 30, "_maze")
-        pack(out)
+        launch(tests, out, target, env, args.maze_deadline_s or args.deadline_s + 30, "_maze")
+        pack(out, target)
     if args.video:
         video_dir = pathlib.Path(args.video)
         video_dir.mkdir(parents=True, exist_ok=True)
@@ -124,9 +120,9 @@ def main(argv=None) -> int:
                          "--video-stride", "3", "--video", str(video_dir / f"{name}.gif"),
                          "--out", str(out / name / "video_test.jsonl")]
                   for name, code in codes.items() if code == 0}
-        launch(videos, out, env, args.video_deadline_s
+        launch(videos, out, target, env, args.video_deadline_s
                or (args.maze_deadline_s or args.deadline_s + 30) + 60, "_video")
-        pack(out)
+        pack(out, target)
     print(f"\n{'run':>10} {'scene':>8} {'noise':>7} {'seed':>4}  SR    CR    AV    MV")
     for name in jobs:
         for fname in ("eval.jsonl", "maze.jsonl"):

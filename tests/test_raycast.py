@@ -99,7 +99,7 @@ def test_culled_camera_matches_mj_ray(scene):
     origins = np.concatenate([xy, np.full((n, 1), z)], 1).astype(np.float32)
     xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
     ours_t, ours_id = map(np.asarray, jax.jit(jax.vmap(
-        lambda o, y: cam.culled.distance(xpos, xmat, o, None, y)))(origins, yaw))
+        lambda o, y: cam.culled.distance(xpos, xmat, o, y)))(origins, yaw))
     ref_t, ref_id = map(np.asarray, jax.jit(jax.vmap(lambda o, y: cam.caster.distance(
         xpos, xmat, o, rotate_yaw(jnp.asarray(cam.directions), y))))(origins, yaw))
     nray = cam.directions.shape[0]
