@@ -80,9 +80,13 @@ class Launched:
             pytest.fail(f"{self.name} process {i} still runs after {timeout} s:\n{self.logs()}")
 
     def out(self, i):
-        """Process i's stdout, less gloo's lines (one per connection)."""
+        """Process i's stdout, less gloo's lines (one per connection). Gloo prints them from
+        several C++ threads, unsynchronised, so two can interleave mid-line ("[Gloo] Rank [Gloo]
+        Rank 1 is connected ...", then "1 is connected to 1 peer ranks. ..."): every line with a
+        piece of one is dropped."""
         text = (self.tmp / f"{self.name}.{i}.out").read_text()
-        return "".join(line for line in text.splitlines(True) if not line.startswith("[Gloo]"))
+        return "".join(line for line in text.splitlines(True)
+                       if "[Gloo]" not in line and "connected peer ranks" not in line)
 
     def err(self, i):
         return (self.tmp / f"{self.name}.{i}.err").read_text()
