@@ -109,6 +109,10 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
     `random_policy=True` plays uniformly random actions instead (the baseline of tests); it
     needs no camera, so its env does not render."""
     c = trainer.config
+    key = (episodes, scene or c.scene_list[0], random_policy, record)
+    cached = getattr(trainer, "evaluators", None)
+    if cached is not None and key in cached:  # the trainer's programs are reused (programs())
+        return cached[key]
     env = envs.make(scene or c.scene_list[0], image_height=c.image_height,
                     image_width=c.image_width, noise=c.noise, render=not random_policy)
 
@@ -120,7 +124,10 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
         return action, carry, info
 
     run = make_episodes(env, episodes, act, record=record)
-    return (lambda params, model_params, rng, regime: run((params, model_params), rng, regime)), env
+    made = (lambda params, model_params, rng, regime: run((params, model_params), rng, regime)), env
+    if cached is not None:
+        cached[key] = made
+    return made
 
 
 def make_controller_evaluator(controller: str, scene: str, episodes: int, image_height: int = 128,
@@ -236,7 +243,7 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
     from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
                                      write_text_atomic)
     from eirm_jax.config import TrainConfig, refuse, validate
-    from eirm_jax.trainer import Trainer, build
+    from eirm_jax.trainer import programs
 
     if not isinstance(ec.episodes, int) or ec.episodes <= 0:
         refuse("episodes", ec.episodes, "a positive integer")
@@ -268,9 +275,8 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
               else list(config.scene_list))
     if not ckpt_dir.is_dir():
         raise CheckpointError(f"--run={ec.run!r}: no checkpoints/ directory")
-    trainer = Trainer(config)
     seeds = config.seed_list
-    init, _, keys, _ = build(trainer, seeds, 1)
+    trainer, (init, _, keys, _) = programs(config, 1)  # the programs of a run just trained
     checkpointer = Checkpointer(ckpt_dir)
     steps = sorted(checkpointer.manager.all_steps())
     number = ec.checkpoint if ec.checkpoint is not None else (steps[-1] if steps else None)

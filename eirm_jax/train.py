@@ -185,7 +185,7 @@ def run(config, log=print) -> dict:
     from eirm_jax.checkpoint import CheckpointError, Checkpointer, load_config_json, write_text_atomic
     from eirm_jax.config import resolve
     from eirm_jax.evaluate import evaluate_seeds, make_evaluator
-    from eirm_jax.trainer import Trainer, build
+    from eirm_jax.trainer import programs
 
     primary = processes.primary
     if not primary:
@@ -213,8 +213,7 @@ def run(config, log=print) -> dict:
         raise CheckpointError(f"{out} already holds checkpoints; pass --resume to continue it or "
                               "choose another --out")
     seeds = config.seed_list
-    trainer = Trainer(config)
-    init, chunk, keys, mesh = build(trainer, seeds, config.devices)
+    trainer, (init, chunk, keys, mesh) = programs(config, config.devices)
     out.mkdir(parents=True, exist_ok=True)
     if primary:
         write_text_atomic(cfg_path, config.to_json())

@@ -26,6 +26,8 @@ dimensions. The host (eirm_jax.train) only logs, evaluates and checkpoints betwe
 from __future__ import annotations
 
 import collections
+import dataclasses
+import json
 import math
 from typing import Any, Optional
 
@@ -100,6 +102,7 @@ class Trainer:
         validate(config)
         self.config = c = config
         self.traces = collections.Counter()  # how often each jitted entry point was traced
+        self.evaluators: dict = {}  # test loops made by evaluate.make_evaluator, reused
         self.scene_envs = [envs.make(name, image_height=c.image_height,
                                      image_width=c.image_width, noise=c.noise)
                            for name in c.scene_list]
@@ -646,3 +649,42 @@ def build(trainer, seeds, devices: Optional[int] = None):
     chunk = jax.jit(chunk_fn, in_shardings=(shardings,), out_shardings=(shardings, replicated),
                     donate_argnums=0)
     return init, chunk, keys, mesh
+
+
+RUN_ONLY_FIELDS = frozenset({
+    "out", "resume", "checkpoint_every", "checkpoint_buffers", "tensorboard", "time_limit_s",
+    "eval_every", "eval_episodes", "eval_noise", "peer_timeout_s", "startup_timeout_s"})
+"""Config fields that change what a run does with its programs, never the programs themselves
+(total_steps too, unless a noise injection window is set in fractions of it)."""
+
+_PROGRAMS: "collections.OrderedDict[tuple, tuple]" = collections.OrderedDict()
+_KEEP_PROGRAMS = 4
+
+
+def programs(config: TrainConfig, devices: Optional[int] = None):
+    """`(trainer, (init, chunk, keys, mesh))` for a resolved config: a `Trainer` and its `build`,
+    shared by every run of this process whose config differs only in `RUN_ONLY_FIELDS`, so that
+    a resumed run, a second run or a test of a run just trained (the CLI, a notebook, the
+    reproduction) reuses the compiled programs instead of tracing and compiling them again. The
+    persistent compilation cache does not cover that reliably: XLA's module for the same program
+    can differ between two traces of one process (jax numbers its private functions in order of
+    creation), and then misses the cache. The newest few configs are kept; a multi-process run
+    is never cached (its programs are compiled ahead, with barriers)."""
+    fields = dataclasses.asdict(config)
+    for name in RUN_ONLY_FIELDS:
+        fields.pop(name, None)
+    if not config.injecting:
+        fields.pop("total_steps", None)
+    key = (json.dumps(fields, sort_keys=True, default=str), devices or len(jax.devices()),
+           jax.process_count())
+    if key in _PROGRAMS:
+        _PROGRAMS.move_to_end(key)
+        return _PROGRAMS[key]
+    trainer = Trainer(config)
+    built = (trainer, build(trainer, config.seed_list, devices))
+    if jax.process_count() == 1:
+        _PROGRAMS[key] = built
+        while len(_PROGRAMS) > _KEEP_PROGRAMS:
+            _PROGRAMS.popitem(last=False)
+    return built
+

@@ -283,12 +283,14 @@ def _measure_ct(plan: Plan, algo: str) -> float:
     else:
         from eirm_jax.checkpoint import load_config_json
         from eirm_jax.config import TrainConfig
-        from eirm_jax.trainer import Trainer
+        from eirm_jax.trainer import programs
 
         d = plan.out / "runs" / f"{plan.scene}_{algo}"
         config = TrainConfig.from_dict(load_config_json(d / "config.json"))
-        trainer = Trainer(config)
-        ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))  # latency does not depend on weights
+        trainer, (init, _, keys, _) = programs(config, 1)
+        ts = init(keys)  # latency does not depend on the weights
+        if len(config.seed_list) > 1:
+            ts = jax.tree.map(lambda x: x[0], ts)
         one = lambda x: x[:1]  # noqa: E731
         obs = jax.tree.map(one, ts.env.obs)
         nm = jax.tree.map(one, ts.env.info["noise_model"])
@@ -415,7 +417,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         from eirm_jax.checkpoint import Checkpointer, load_config_json
         from eirm_jax.config import TrainConfig
         from eirm_jax.evaluate import make_evaluator
-        from eirm_jax.trainer import Trainer, build
+        from eirm_jax.trainer import programs
 
         import envs
 
@@ -424,8 +426,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         # the episodes, kept: a reused reproduction replots them (named by the run's step)
         cache = d / f"maze_traces_{_final_step(d)}.npz"
         if not cache.is_file():
-            trainer = Trainer(config)
-            init, _, keys, _ = build(trainer, config.seed_list, 1)
+            trainer, (init, _, keys, _) = programs(config, 1)
             ck = Checkpointer(d / "checkpoints")
             try:
                 state, _ = ck.restore(max(ck.manager.all_steps()), init(keys))

@@ -231,6 +231,9 @@ def test_damaged_checkpoint_falls_back_to_the_newest_intact_one(open_scene, lear
 
 def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, learned, tmp_path,
                                                               capsys, monkeypatch):
+    import collections
+
+    from eirm_jax import trainer as trainer_lib
     from eirm_jax.evaluate import main
     from eirm_jax.trainer import Trainer
 
@@ -238,11 +241,16 @@ def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, lear
     act = Trainer.act
     monkeypatch.setattr(Trainer, "act", lambda self, *a, **k: (traces.append(1),
                                                               act(self, *a, **k))[1])
+    # a process that did not train the run: its programs are made afresh
+    monkeypatch.setattr(trainer_lib, "_PROGRAMS", collections.OrderedDict())
     run_dir = learned["eirm"]["out"]
     out = tmp_path / "test.jsonl"
     assert main(["--run", run_dir, "--noise", "normal,level2", "--episodes", "32",
                  "--out", str(out)]) == 0
     assert len(traces) == 1  # one compiled evaluator for both noise levels
+    assert main(["--run", run_dir, "--noise", "level1", "--episodes", "32",
+                 "--out", str(tmp_path / "again.jsonl")]) == 0
+    assert len(traces) == 1  # and a second test of the run in this process reuses it
     rows = [json.loads(x) for x in out.read_text().splitlines()]
     assert [(r["scene"], r["noise"]) for r in rows] == [("open", "normal"), ("open", "level2")]
     final = learned["eirm"]["final_eval"][0]  # trained under "normal": the same episodes
@@ -346,3 +354,19 @@ def test_tensorboard_events_carry_every_logged_scalar(learned):
     for r in final:
         (step, value), = scalars[f"eval/{r['noise']}/success_rate"][-1:]
         assert step == r["step"] and value == pytest.approx(r["success_rate"])
+
+
+def test_runs_that_differ_only_in_run_fields_share_programs(open_scene):
+    from eirm_jax.config import TrainConfig, resolve
+    from eirm_jax.trainer import programs
+
+    def made(**kw):
+        cfg, _ = resolve(TrainConfig(algo="sac", **{**CONFIG, "total_steps": STEPS, **kw}), "cpu")
+        return programs(cfg, None)
+
+    first = made(out="/tmp/a", eval_episodes=4)
+    assert made(out="/tmp/b", eval_episodes=8, checkpoint_every=3, resume=True,
+                total_steps=2 * STEPS) is first  # inject off: total_steps is a run field
+    assert made(out="/tmp/a", gamma=0.9)[0] is not first[0]  # a program field
+    window = dict(inject="high", inject_window=(0.4, 0.6))  # the window is in total_steps
+    assert made(**window)[0] is not made(total_steps=2 * STEPS, **window)[0]
