@@ -134,7 +134,8 @@ def make_controller_evaluator(controller: str, scene: str, episodes: int, image_
                               image_width: int = 160, render: bool = False,
                               record: bool = False, controller_config=None):
     """A non-learning controller's test loop (`--controller`): `(evaluate(rng, regime), env)`.
-    The env renders only when `render` (MPC-CBF senses with the rangefinder, not the camera).
+    The env renders when `render` or when the controller sights the goal marker with the camera
+    (MPC-CBF's default; it senses obstacles with the rangefinder).
     `controller_config`: the controller's settings (default `mpc_cbf.MPCCBFConfig()`)."""
     from eirm_jax import mpc_cbf
 
@@ -142,8 +143,10 @@ def make_controller_evaluator(controller: str, scene: str, episodes: int, image_
         from eirm_jax.config import refuse
 
         refuse("controller", controller, ", ".join(CONTROLLERS))
-    env = envs.make(scene, image_height=image_height, image_width=image_width, render=render)
-    _, init, act_mpc = mpc_cbf.make_policy(env, controller_config or mpc_cbf.MPCCBFConfig())
+    controller_config = controller_config or mpc_cbf.MPCCBFConfig()
+    env = envs.make(scene, image_height=image_height, image_width=image_width,
+                    render=render or controller_config.goal_sighting)
+    _, init, act_mpc = mpc_cbf.make_policy(env, controller_config)
 
     def act(params, plans, obs, noise_model, k):
         action, plans = act_mpc(plans, obs, k)

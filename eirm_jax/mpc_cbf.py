@@ -101,7 +101,36 @@ class MPCCBFConfig:
     cells keep narrow passages (where the grid's inflation would close them) on the map at a
     price; cells with less clearance are blocked."""
 
+    goal_sighting: bool = True
+    """Localise with the goal marker the camera sees (the learners see it too): the green
+    post's pixels give its bearing (their mean azimuth) and its range (from the elevation of
+    its top, a known height above the camera), hence where the robot stands, the goal being
+    known in the world. The controller then plans from its own position estimate, a small
+    filter: dead reckoning with the measured speed and the (noise-free) heading, pulled
+    toward each sighting by `sighting_gain` and toward the odometry, less the bias the
+    sightings estimate, by `odometry_gain`. Needs the camera (an env with render=True).
+    False: the raw odometry (levels 1 and 2, whose bias exceeds the success radius, then
+    fail by construction)."""
+    sighting_gain: float = 0.5
+    """Pull of a sighting on the position estimate, in (0, 1] (1 at the first sighting)."""
+    odometry_gain: float = 0.1
+    """Pull of the bias-corrected odometry on the position estimate, in [0, 1]."""
+    sighting_pixels: int = 3
+    """Marker pixels a frame needs to count as a sighting."""
+    sighting_range: tuple = (0.7, 6.0)
+    """Ranges (m) at which a sighting counts: nearer, the post's top leaves the rows that
+    resolve it and its range estimate degrades (measured: bias errors of 1 m and more below
+    0.5 m); farther, a pixel spans too much range."""
+
     def __post_init__(self):
+        if not 0 < self.sighting_gain <= 1:
+            raise invalid("sighting_gain", self.sighting_gain, "0 < sighting_gain <= 1")
+        if not 0 <= self.odometry_gain <= 1:
+            raise invalid("odometry_gain", self.odometry_gain, "0 <= odometry_gain <= 1")
+        if not 0 <= self.sighting_range[0] < self.sighting_range[1]:
+            raise invalid("sighting_range", self.sighting_range, "(near, far) with 0 <= near < far")
+        if not isinstance(self.sighting_pixels, int) or self.sighting_pixels <= 0:
+            raise invalid("sighting_pixels", self.sighting_pixels, "a positive integer")
         for f in ("horizon", "samples", "iterations", "elites"):
             v = getattr(self, f)
             if not isinstance(v, int) or v <= 0:
@@ -131,6 +160,50 @@ class PlanState:
     mean: jax.Array  # (H, 2) the previous plan, shifted
     cost_to_go: jax.Array  # (nx, ny) metres to the episode's goal over the route grid; (1, 1)
     # zeros without a route
+    position: jax.Array  # (2,) the controller's position estimate (world, m; goal sighting)
+    bias: jax.Array  # (2,) the odometry's position bias, the mean over the sightings (m)
+    sightings: jax.Array  # () frames of this episode in which the goal marker was seen
+    started: jax.Array  # () whether `position` has been initialised (at the first step)
+
+
+class GoalSighter:
+    """Finds the goal marker (a green post) in the fisheye frame: its bearing and range from
+    the camera, by colour, with the camera's geometry (envs.camera's equidistant model)."""
+
+    def __init__(self, env):
+        from envs.camera import fisheye_directions, focal_length
+
+        cfg = env.config
+        dirs = fisheye_directions(cfg.image_height, cfg.image_width, cfg.fov_deg)
+        self.azimuth = jnp.asarray(np.arctan2(dirs[:, 1], dirs[:, 0]), jnp.float32)
+        self.elevation = jnp.asarray(np.arcsin(np.clip(dirs[:, 2], -1, 1)), jnp.float32)
+        geoms = env.geometry.goal_geoms
+        if len(geoms) != 1:
+            raise ValueError(f"goal sighting needs one goal-marker geom; the scene has "
+                             f"{len(geoms)}")
+        radius, half = (float(v) for v in env.mj_model.geom_size[geoms[0], :2])
+        self.rgb = np.asarray(env.mj_model.geom_rgba[geoms[0], :3], np.float32)
+        # the marker stands on its mocap body, placed at 0.6 m (envs.nav_env), a capsule
+        self.height_above_camera = 0.6 + half + radius - float(env.camera_offset[2])
+        self.camera_xy = jnp.asarray(env.camera_offset[:2], jnp.float32)
+        # the topmost marker pixel's centre lies on average half a pixel below the marker's top
+        self.half_pixel = 0.5 / focal_length(cfg.image_width, cfg.fov_deg)
+
+    def sight(self, frame: jax.Array):
+        """(seen pixels, bearing (rad, camera frame), range (m)) of the marker in one frame
+        (H, W, 3) uint8. A pixel is the marker's when its green exceeds both other channels by
+        a factor of 3 and by 30 levels: the marker is (0.10, 0.95, 0.20), the greenest other
+        colour of the scenes (0.20, 0.55, 0.25) is 2.2 times greener than it is red."""
+        f = frame.reshape(-1, 3).astype(jnp.float32)
+        other = jnp.maximum(f[:, 0], f[:, 2])
+        mask = (f[:, 1] > 3.0 * other) & (f[:, 1] - other > 30.0)
+        count = jnp.sum(mask)
+        w = mask.astype(jnp.float32)
+        bearing = jnp.arctan2(jnp.sum(w * jnp.sin(self.azimuth)),
+                              jnp.sum(w * jnp.cos(self.azimuth)))
+        top = jnp.max(jnp.where(mask, self.elevation, -jnp.pi)) + self.half_pixel
+        distance = self.height_above_camera / jnp.tan(jnp.clip(top, 1e-2, 1.5))
+        return count, bearing, distance
 
 
 class RouteMap:
@@ -226,32 +299,72 @@ class MPCCBF:
         self.dd, self.dphi = state_indices("goal_distance", "goal_heading")
         self.px, self.py, self.hc, self.hs = state_indices("position_x", "position_y",
                                                            "heading_cos", "heading_sin")
+        self.v_index = state_indices("linear_velocity")[0]
+        self.sighter = None
+        if config.goal_sighting:
+            if env.camera is None or not env.config.goal_marker:
+                raise ValueError("MPCCBFConfig(goal_sighting=True) needs the camera and the goal "
+                                 "marker (an env with render=True, goal_marker=True); "
+                                 "goal_sighting=False plans on odometry alone")
+            self.sighter = GoalSighter(env)
         self.route = (RouteMap(env.geometry, self.half_width + config.route_margin,
                                config.route_spacing, self.half_width - config.route_margin,
                                config.route_tight_cost) if config.route else None)
 
-    def _pose_and_goal(self, state):
+    def _pose_and_goal(self, state, position=None):
         """The noisy odometry pose (x, y, heading) and the goal in the body frame and the world
-        (the goal features are relative to the noisy position, so the world goal is exact)."""
+        (the goal features are relative to the noisy position, so the world goal is exact).
+        With `position`, the pose is there instead, and the body-frame goal follows."""
         d = state[self.dd] * self.d_max
         phi = state[self.dphi] * jnp.pi
         goal = d * jnp.stack([jnp.cos(phi), jnp.sin(phi)])
         heading = jnp.arctan2(state[self.hs], state[self.hc])
-        position = jnp.stack([state[self.px], state[self.py]])
+        odometry = jnp.stack([state[self.px], state[self.py]])
         c, s = jnp.cos(heading), jnp.sin(heading)
-        world_goal = position + jnp.stack([c * goal[0] - s * goal[1], s * goal[0] + c * goal[1]])
+        world_goal = odometry + jnp.stack([c * goal[0] - s * goal[1], s * goal[0] + c * goal[1]])
+        if position is None:
+            return odometry, heading, goal, world_goal
+        rel = world_goal - position
+        goal = jnp.stack([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
         return position, heading, goal, world_goal
 
     def init(self, state=None) -> PlanState:
         """The plan of a new episode; with a route, `state` (the episode's first noisy state)
         gives the goal the cost-to-go is computed for."""
         mean = jnp.zeros((self.config.horizon, 2))
+        fresh = dict(position=jnp.zeros(2), bias=jnp.zeros(2),
+                     sightings=jnp.zeros((), jnp.int32), started=jnp.zeros((), bool))
         if self.route is None:
-            return PlanState(mean=mean, cost_to_go=jnp.zeros((1, 1)))
+            return PlanState(mean=mean, cost_to_go=jnp.zeros((1, 1)), **fresh)
         if state is None:
             raise ValueError("MPC-CBF with a route needs the episode's first state in init")
         goal = self._pose_and_goal(state)[3]
-        return PlanState(mean=mean, cost_to_go=self.route.cost_to_go(goal))
+        return PlanState(mean=mean, cost_to_go=self.route.cost_to_go(goal), **fresh)
+
+    def correct(self, plan: PlanState, state, frame):
+        """The plan's position estimate moved to this step, with this frame's sighting of the
+        goal marker (see `MPCCBFConfig.goal_sighting`)."""
+        c = self.config
+        odometry, heading, _, world_goal = self._pose_and_goal(state)
+        count, bearing, distance = self.sighter.sight(frame)
+        cos, sin = jnp.cos(heading), jnp.sin(heading)
+        rot = lambda v: jnp.stack([cos * v[0] - sin * v[1], sin * v[0] + cos * v[1]])  # noqa: E731
+        seen = distance * jnp.stack([jnp.cos(bearing), jnp.sin(bearing)])  # camera frame
+        sighted = world_goal - rot(self.sighter.camera_xy + seen)  # the robot, by the sighting
+        lo, hi = c.sighting_range
+        ok = (count >= c.sighting_pixels) & (distance >= lo) & (distance <= hi)
+        n = plan.sightings + ok.astype(jnp.int32)
+        bias = jnp.where(ok, plan.bias + (odometry - sighted - plan.bias) / jnp.maximum(n, 1),
+                         plan.bias)
+        # dead reckoning over the last control period, with the measured speed
+        moved = plan.position + state[self.v_index] * self.dt * jnp.stack([cos, sin])
+        position = jnp.where(plan.started, moved, odometry)
+        anchor = jnp.where(n > 0, odometry - bias, odometry)
+        position = position + c.odometry_gain * (anchor - position)
+        gain = jnp.where(plan.sightings == 0, 1.0, c.sighting_gain)
+        position = jnp.where(ok, position + gain * (sighted - position), position)
+        return plan.replace(position=position, bias=bias, sightings=n,
+                            started=jnp.ones((), bool))
 
     def _rollout(self, controls):
         """Poses (H, 3) in the current body frame from normalised controls (H, 2)."""
@@ -321,7 +434,9 @@ class MPCCBF:
         """One decision for one episode: (plan, noisy state (S,), ranges (num_rays,), key) ->
         (action in [-1, 1]^2, next plan)."""
         c = self.config
-        position, heading, goal, _ = self._pose_and_goal(state)  # from noisy odometry
+        # the position estimate of the goal sightings, or the noisy odometry without them
+        position, heading, goal, _ = self._pose_and_goal(
+            state, plan.position if self.sighter is not None else None)
         valid = ranges < self.max_range
         obstacles = self.mount + ranges[:, None] * jnp.stack(
             [jnp.cos(self.ray_angles), jnp.sin(self.ray_angles)], -1)
@@ -375,9 +490,12 @@ def make_policy(env, config: MPCCBFConfig = MPCCBFConfig()):
 
     def act(plans, obs, rng):
         keys = jax.random.split(rng, obs["state"].shape[0])
+        if ctrl.sighter is not None:  # the newest frame of the stack
+            plans = jax.vmap(ctrl.correct)(plans, obs["state"], obs["image"][:, -1])
         return jax.vmap(ctrl.act)(plans, obs["state"], obs["ranges"], keys)
 
     return ctrl, init, act
 
 
-__all__ = ["MPCCBF", "MPCCBFConfig", "PlanState", "RouteMap", "box_distance", "make_policy"]
+__all__ = ["GoalSighter", "MPCCBF", "MPCCBFConfig", "PlanState", "RouteMap", "box_distance",
+           "make_policy"]

@@ -6,6 +6,7 @@
 #     bash experiments/gpu_calls.sh canteen      # issue 9: canteen, eirm, 3 seeds, + a GIF
 #     bash experiments/gpu_calls.sh multiscene   # issue 11: office+canteen, then maze zero-shot
 #     bash experiments/gpu_calls.sh bench        # issue 12: camera, env step, act, learner
+#     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
 #
 # Everything goes under $OUT in at most 8 files (the device returns no more): gpu.txt (card,
 # commit), log.txt, runs.tar.gz or the benchmarks' JSON, and a GIF.
@@ -51,8 +52,21 @@ bench)
       --chunks 3 --batch-size 256,1024 --seeds 1,3 --profile /tmp/prof --json "$OUT/bench_train.json"
   } > "$OUT/log.txt" 2>&1
   ;;
+quick)
+  # the camera and the deployed step only, for a call of about 3 minutes
+  {
+    echo "== bench_render"; timeout 100 python experiments/bench_render.py --scenes office \
+      --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --json "$OUT/bench_render.json"
+    echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
+      --encoder-dtype float32 --json "$OUT/bench_act.json"
+    echo "== bench_act, XLA command buffers (CUDA graphs) for every op"
+    XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL --xla_gpu_graph_min_graph_size=1" \
+      timeout 45 python experiments/bench_act.py --algos eirm --encoder-dtype float32 \
+      --json "$OUT/bench_act_graphs.json"
+  } > "$OUT/log.txt" 2>&1
+  ;;
 *)
-  echo "usage: $0 canteen|multiscene|bench" >&2; exit 2
+  echo "usage: $0 canteen|multiscene|bench|quick" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"

@@ -73,7 +73,8 @@ SMOKE = dict(image_height=8, image_width=10, num_envs=2, iterations_per_chunk=10
 def smoke_controller():
     from eirm_jax.mpc_cbf import MPCCBFConfig
 
-    return MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4)
+    # no goal sighting: its camera would render at the test command's 128 x 160 on the CPU
+    return MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4, goal_sighting=False)
 
 
 @dataclasses.dataclass
@@ -272,9 +273,10 @@ def _measure_ct(plan: Plan, algo: str) -> float:
     if algo in CONTROLLERS:
         from eirm_jax import mpc_cbf
 
-        env = envs.make(plan.scene, image_height=8, image_width=10, render=False)
-        _, init, act = mpc_cbf.make_policy(env, smoke_controller() if plan.smoke
-                                           else mpc_cbf.MPCCBFConfig())
+        controller = smoke_controller() if plan.smoke else mpc_cbf.MPCCBFConfig()
+        size = dict(image_height=8, image_width=10) if plan.smoke else {}  # the paper's camera
+        env = envs.make(plan.scene, render=controller.goal_sighting, **size)
+        _, init, act = mpc_cbf.make_policy(env, controller)
         state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 1),
                                                         jnp.int32(0))
         fn = jax.jit(lambda p, o, k: act(p, o, k)[0])

@@ -3,7 +3,10 @@
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+# LLVM at -O1: compiling dominates the suite, and -O1 compiles the programs about 20 % faster
+# than the default -O2 with no slower execution here (measured on the learning test)
+os.environ.setdefault("XLA_FLAGS",
+                      "--xla_cpu_multi_thread_eigen=true --xla_backend_optimization_level=1")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -15,7 +15,8 @@ from eirm_jax.mpc_cbf import MPCCBF, MPCCBFConfig, box_distance
 @pytest.fixture(scope="module")
 def ctrl():
     return MPCCBF(envs.make("office", render=False, image_height=4, image_width=4),
-                  MPCCBFConfig(horizon=8, samples=64, iterations=3, elites=8, route=False))
+                  MPCCBFConfig(horizon=8, samples=64, iterations=3, elites=8, route=False,
+                               goal_sighting=False))
 
 
 def test_box_distance_matches_numpy():
@@ -168,6 +169,46 @@ def test_route_cost_to_go_is_the_shortest_path_and_has_no_local_minimum(scene):
     centres = route.origin + (np.argwhere(reach)[:50] + 0.5) * route.spacing
     np.testing.assert_allclose(route.lookup(jnp.asarray(field), jnp.asarray(centres)),
                                field[reach][:50], rtol=1e-5, atol=1e-4)
+
+
+def test_goal_sighting_measures_the_marker_and_the_odometry_bias():
+    """The sighter, on first frames of level-2 episodes (2 m of odometry bias): bearing and
+    range of the green post against the true pose, and the bias the controller estimates from
+    one sighting against the true one (noisy less true position)."""
+    from envs import noise as noise_lib
+
+    env = envs.make("office", image_height=64, image_width=80)
+    ctrl = MPCCBF(env, MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4))
+    with pytest.raises(ValueError, match="goal_sighting"):
+        MPCCBF(envs.make("office", render=False, image_height=4, image_width=4), MPCCBFConfig())
+    states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+        jax.random.split(jax.random.PRNGKey(3), 48), jnp.int32(noise_lib.regime_index("level2")))
+    frames = states.obs["image"][:, -1]
+    count, bearing, distance = jax.vmap(ctrl.sighter.sight)(frames)
+    plans = jax.vmap(lambda s, f: ctrl.correct(ctrl.init(s), s, f))(states.obs["state"], frames)
+    true = np.asarray(states.metrics["true_position"])
+    goal = np.asarray(states.info["goal"])
+    seen = np.asarray(count) >= 3
+    near = seen & (np.linalg.norm(goal - true, axis=-1) < 4.0)
+    assert near.sum() >= 3, int(seen.sum())
+    offset = np.asarray(ctrl.sighter.camera_xy)
+    heading = np.arctan2(np.asarray(states.obs["state"][:, ctrl.hs]),
+                         np.asarray(states.obs["state"][:, ctrl.hc]))
+    c, s_ = np.cos(heading), np.sin(heading)
+    cam = true + np.stack([c * offset[0] - s_ * offset[1], s_ * offset[0] + c * offset[1]], -1)
+    rel = goal - cam
+    want_bearing = np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - heading)))
+    got = np.angle(np.exp(1j * (np.asarray(bearing) - want_bearing)))
+    assert np.all(np.abs(got[near]) < 0.08), got[near]  # a few pixels of 80 over 210 degrees
+    want_range = np.linalg.norm(rel, axis=-1)
+    assert np.all(np.abs(np.asarray(distance)[near] - want_range[near])
+                  < 0.1 + 0.1 * want_range[near])
+    bias = np.asarray(states.metrics["noisy_position"]) - true
+    assert np.all(np.abs(bias[near]).max(-1) > 1.0)  # level 2: the bias is large
+    err = np.linalg.norm(np.asarray(plans.bias)[near] - bias[near], axis=-1)
+    assert np.all(err < 0.5), err  # within the success radius after one sighting
+    assert np.all(np.asarray(plans.sightings) == seen)
+    assert np.all(np.asarray(plans.bias)[~seen] == 0)  # nothing seen: no correction
 
 
 def test_controller_cli_refuses_bad_input(capsys):

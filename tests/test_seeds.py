@@ -18,20 +18,34 @@ CONFIG = dict(scene="office", algo="eirm", noise="normal", inject="off", image_h
 
 
 def _metrics(seeds):
+    """Each seed's metrics of one chunk of the program of all `seeds`, vmapped."""
     cfg, _ = resolve(TrainConfig(seeds=",".join(map(str, seeds)), **CONFIG), "cpu")
     trainer = Trainer(cfg)
-    assert trainer.nets.unroll_seeds == (len(seeds) > 1)
+    assert trainer.nets.unroll_seeds
     init, chunk, keys, _ = build(trainer, seeds, 1)
     _, metrics = chunk(init(keys))
     return {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
 
 
+def _single_seed_metrics(seeds):
+    """Each seed's metrics of one chunk of the single-seed program (the seed is its key)."""
+    cfg, _ = resolve(TrainConfig(**CONFIG), "cpu")
+    trainer = Trainer(cfg)
+    assert not trainer.nets.unroll_seeds
+    init, chunk, _, _ = build(trainer, (0,), 1)  # one compilation serves every seed
+    out = []
+    for seed in seeds:
+        _, metrics = chunk(init(jax.random.PRNGKey(seed)))
+        out.append({k: np.asarray(v) for k, v in jax.device_get(metrics).items()})
+    assert trainer.traces["chunk"] == 1
+    return out
+
+
 def test_vmapped_seeds_match_single_seed_programs():
     both = _metrics((0, 1))
-    for i, seed in enumerate((0, 1)):
-        single = _metrics((seed,))
+    for seed, single in enumerate(_single_seed_metrics((0, 1))):
         for key, ref in single.items():
-            got = both[key][i]
+            got = both[key][seed]
             scale = np.abs(ref) + 1e-3
             worst = float(np.max(np.abs(got - ref) / scale))
             assert worst < 1e-3, (seed, key, worst)

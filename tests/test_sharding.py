@@ -56,7 +56,9 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_eight_devices_match_one_and_checkpoints_move(tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8",
+    # one chunk of a tiny program runs: compiling dominates, so XLA's backend optimises little
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8 "
+           "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true",
            "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
     out = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], capture_output=True,
                          text=True, env=env, cwd=str(REPO), timeout=1200)
