@@ -21,7 +21,7 @@ and a non-learning controller (the paper's MPC-CBF, `eirm_jax.mpc_cbf`) with the
 and rows:
 
     python -m eirm_jax.evaluate --controller mpc_cbf --scenes office --noise level0,level1,level2 \
-        --episodes 100 [--seeds 0,1,2] [--video FILE.gif]
+        --episodes 100 [--seeds 0,1,2] [--camera 128x160] [--video FILE.gif]
 """
 
 from __future__ import annotations
@@ -201,6 +201,9 @@ class EvalConfig:
     out: Optional[str] = None
     """JSON-lines file for the results (replaced atomically); default <run>/test.jsonl, or
     <controller>_test.jsonl in the working directory."""
+    camera: str = "128x160"
+    """With --controller: the camera's image size, HxW (MPC-CBF sights the goal marker with
+    it). A trained run always uses the size it was trained at."""
     video: Optional[str] = None
     """Also write a video of a few test episodes to this .gif (or .mp4, with ffmpeg): the
     fisheye view, the map with the true and the received path, PL against AL."""
@@ -340,11 +343,18 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
     if not seeds:
         refuse("seeds", ec.seeds, "comma-separated integers")
     scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else ["office"]
+    try:
+        height, width = (int(v) for v in ec.camera.lower().split("x"))
+    except ValueError:
+        height = width = 0
+    if height <= 0 or width <= 0:
+        refuse("camera", ec.camera, "HxW with positive integers, e.g. 128x160")
     log(f"{ec.controller}: {ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise "
-        "level")
+        f"level, camera {height}x{width}")
     rows = []
     for scene in scenes:
         evaluate, _ = make_controller_evaluator(ec.controller, scene, ec.episodes,
+                                                image_height=height, image_width=width,
                                                 controller_config=controller_config)
         for noise in noises:
             regime = jnp.int32(noise_lib.regime_index(noise))
@@ -365,6 +375,7 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
         from eirm_jax.video import write_video
 
         evaluate, env = make_controller_evaluator(ec.controller, scenes[0], ec.video_episodes,
+                                                  image_height=height, image_width=width,
                                                   render=True, record=True,
                                                   controller_config=controller_config)
         rng = jax.random.PRNGKey(10_000 + seeds[0])

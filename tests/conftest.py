@@ -20,3 +20,16 @@ SMALL = dict(image_height=12, image_width=16, num_range_rays=32)
 @pytest.fixture(scope="session")
 def small_overrides():
     return dict(SMALL)
+
+
+# The files that take longest (BENCHMARKS.md, "The test suite on CPU") go first: with
+# --dist loadfile each file runs on one worker, and a long file started last would keep the
+# run going alone while the other worker idles.
+LONGEST_FIRST = ("test_reproduce.py", "test_train.py", "test_multiprocess.py",
+                 "test_multiscene.py", "test_seeds.py", "test_sharding.py", "test_notebooks.py",
+                 "test_envs.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept within

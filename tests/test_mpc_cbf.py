@@ -221,6 +221,7 @@ def test_controller_cli_refuses_bad_input(capsys):
                           (["--controller", "mpc_cbf", "--seeds", "a"], "--seeds='a'"),
                           (["--controller", "mpc_cbf", "--checkpoint", "3"], "--checkpoint=3"),
                           (["--controller", "mpc_cbf", "--video", "v.avi"], "--video='v.avi'"),
+                          (["--controller", "mpc_cbf", "--camera", "12"], "--camera='12'"),
                           ([], "--run=None")]:
         assert main(args) == 2, args
         err = capsys.readouterr().err
