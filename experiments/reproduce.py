@@ -437,7 +437,8 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
             pick = (lambda x: x[0]) if len(config.seed_list) > 1 else (lambda x: x)  # noqa: E731
             params = jax.tree.map(pick, state.params)
             mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
-            evaluate = make_evaluator(trainer, 4, "maze")[0]
+            # the maze zero-shot test's own program (kept on the trainer): no new compilation
+            evaluate = make_evaluator(trainer, plan.maze_episodes, "maze")[0]
             saved = {}
             for lvl in LEVELS:
                 totals, tr = evaluate(params, mp, jax.random.PRNGKey(20_000),
@@ -452,15 +453,15 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         env = envs.make("maze", image_height=8, image_width=10, render=False)
         k_reset = jax.random.split(jax.random.PRNGKey(20_000))[0]  # the evaluator's episode 0
         for ax, lvl in zip(axes, LEVELS):
-            st0 = jax.jit(env.reset)(jax.random.split(k_reset, 4)[0],
+            alive = saved[f"{lvl}/alive"] > 0
+            st0 = jax.jit(env.reset)(jax.random.split(k_reset, alive.shape[1])[0],
                                      jnp.int32(noise_lib.regime_index(lvl)))
             scratch = plt.figure()
             draw(env, st0, ax, scratch.gca())
             plt.close(scratch)
-            alive = saved[f"{lvl}/alive"] > 0
             true_xy, noisy = saved[f"{lvl}/true"], saved[f"{lvl}/noisy"]
             goals = saved[f"{lvl}/goal"]
-            for i in range(alive.shape[1]):
+            for i in range(min(4, alive.shape[1])):  # four episodes keep the map readable
                 m = alive[:, i]
                 ax.plot(true_xy[m, i, 0], true_xy[m, i, 1], color="k", lw=1.4)
                 ax.plot(noisy[m, i, 0], noisy[m, i, 1], color="tab:purple", lw=0.8, ls="--")
