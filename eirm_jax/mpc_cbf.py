@@ -4,9 +4,10 @@ Model-predictive control over a unicycle model, x' = x + v cos(theta) dt,
 y' = y + v sin(theta) dt, theta' = theta + w dt, minimising goal-tracking error and control
 effort over a short horizon, subject to the discrete-time control-barrier condition
 h(s_{k+1}) >= (1 - mu) h(s_k) on the rangefinder's clearance. It acts on what the robot senses,
-as the learners do: the goal from the noisy goal features (dd, dphi) of the noisy odometry, the
-obstacles from the rangefinder ring (their points in the body frame at the current step, held
-fixed over the horizon and re-sensed at every step).
+as the learners do: the goal from the noisy goal features (dd, dphi) of the noisy odometry, its
+own position from that odometry corrected by the goal marker its camera sees (`GoalSighter`,
+`goal_sighting=True`), the obstacles from the rangefinder ring (their points in the body frame
+at the current step, held fixed over the horizon and re-sensed at every step).
 
 Optimiser: the cross-entropy method over control sequences (a sampling method). Why sampling: the
 barrier is a minimum over 64 ray points of a box distance, non-smooth and often active, where a
@@ -36,7 +37,8 @@ distance from the rectangle to the sensed obstacle points, minus a safety margin
 circumscribed circle ("circle").
 
 Measured (BENCHMARKS.md): office level 0, 32 episodes, SR 0.53 without the route, 0.94 with it
-(margin 0.05 m), no collisions either way.
+(margin 0.05 m), no collisions either way; 100 episodes with goal sighting (64 x 80 camera):
+SR 0.87 / 0.44 / 0.46 at levels 0 / 1 / 2, against 0.94 / 0.04 / 0.05 on odometry alone.
 """
 
 from __future__ import annotations
