@@ -110,9 +110,8 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
     needs no camera, so its env does not render."""
     c = trainer.config
     key = (episodes, scene or c.scene_list[0], random_policy, record)
-    cached = getattr(trainer, "evaluators", None)
-    if cached is not None and key in cached:  # the trainer's programs are reused (programs())
-        return cached[key]
+    if key in trainer.evaluators:  # kept with the trainer's programs (trainer.programs)
+        return trainer.evaluators[key]
     env = envs.make(scene or c.scene_list[0], image_height=c.image_height,
                     image_width=c.image_width, noise=c.noise, render=not random_policy)
 
@@ -124,10 +123,9 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
         return action, carry, info
 
     run = make_episodes(env, episodes, act, record=record)
-    made = (lambda params, model_params, rng, regime: run((params, model_params), rng, regime)), env
-    if cached is not None:
-        cached[key] = made
-    return made
+    trainer.evaluators[key] = (
+        lambda params, model_params, rng, regime: run((params, model_params), rng, regime)), env
+    return trainer.evaluators[key]
 
 
 def make_controller_evaluator(controller: str, scene: str, episodes: int, image_height: int = 128,

@@ -277,6 +277,12 @@ class RouteMap:
                 + (1 - fx) * fy * field[i, j + 1] + fx * fy * field[i + 1, j + 1])
 
 
+def to_world(v, heading):
+    """Body-frame vectors (..., 2) in world axes, for a robot heading `heading` (rad)."""
+    c, s = jnp.cos(heading), jnp.sin(heading)
+    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
 def box_distance(points, half_length: float, half_width: float):
     """Distance from body-frame points (..., 2) to a centred rectangle (0 inside)."""
     outside = jnp.maximum(jnp.abs(points) - jnp.array([half_length, half_width]), 0.0)
@@ -322,13 +328,10 @@ class MPCCBF:
         goal = d * jnp.stack([jnp.cos(phi), jnp.sin(phi)])
         heading = jnp.arctan2(state[self.hs], state[self.hc])
         odometry = jnp.stack([state[self.px], state[self.py]])
-        c, s = jnp.cos(heading), jnp.sin(heading)
-        world_goal = odometry + jnp.stack([c * goal[0] - s * goal[1], s * goal[0] + c * goal[1]])
+        world_goal = odometry + to_world(goal, heading)
         if position is None:
             return odometry, heading, goal, world_goal
-        rel = world_goal - position
-        goal = jnp.stack([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
-        return position, heading, goal, world_goal
+        return position, heading, to_world(world_goal - position, -heading), world_goal
 
     def init(self, state=None) -> PlanState:
         """The plan of a new episode; with a route, `state` (the episode's first noisy state)
@@ -349,17 +352,16 @@ class MPCCBF:
         c = self.config
         odometry, heading, _, world_goal = self._pose_and_goal(state)
         count, bearing, distance = self.sighter.sight(frame)
-        cos, sin = jnp.cos(heading), jnp.sin(heading)
-        rot = lambda v: jnp.stack([cos * v[0] - sin * v[1], sin * v[0] + cos * v[1]])  # noqa: E731
         seen = distance * jnp.stack([jnp.cos(bearing), jnp.sin(bearing)])  # camera frame
-        sighted = world_goal - rot(self.sighter.camera_xy + seen)  # the robot, by the sighting
+        sighted = world_goal - to_world(self.sighter.camera_xy + seen, heading)  # by the sighting
         lo, hi = c.sighting_range
         ok = (count >= c.sighting_pixels) & (distance >= lo) & (distance <= hi)
         n = plan.sightings + ok.astype(jnp.int32)
         bias = jnp.where(ok, plan.bias + (odometry - sighted - plan.bias) / jnp.maximum(n, 1),
                          plan.bias)
         # dead reckoning over the last control period, with the measured speed
-        moved = plan.position + state[self.v_index] * self.dt * jnp.stack([cos, sin])
+        moved = plan.position + state[self.v_index] * self.dt * jnp.stack(
+            [jnp.cos(heading), jnp.sin(heading)])
         position = jnp.where(plan.started, moved, odometry)
         anchor = jnp.where(n > 0, odometry - bias, odometry)
         position = position + c.odometry_gain * (anchor - position)
@@ -408,10 +410,7 @@ class MPCCBF:
             bearing = jnp.arctan2(goal[1] - poses[:, 1], goal[0] - poses[:, 0]) - poses[:, 2]
         else:
             field, position, heading, descent = route
-            ch, sh = jnp.cos(heading), jnp.sin(heading)
-            world = position + jnp.stack([ch * poses[:, 0] - sh * poses[:, 1],
-                                          sh * poses[:, 0] + ch * poses[:, 1]], -1)
-            dist = self.route.lookup(field, world)
+            dist = self.route.lookup(field, position + to_world(poses[:, :2], heading))
             bearing = descent - poses[:, 2]  # along the route's steepest descent
         tracking = jnp.sum(dist) + c.terminal_weight * dist[-1]
         tracking = tracking + c.heading_weight * jnp.sum(1.0 - jnp.cos(bearing))

@@ -687,4 +687,3 @@ def programs(config: TrainConfig, devices: Optional[int] = None):
         while len(_PROGRAMS) > _KEEP_PROGRAMS:
             _PROGRAMS.popitem(last=False)
     return built
-

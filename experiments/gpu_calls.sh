@@ -16,23 +16,35 @@ export PYTHONUNBUFFERED=1
 { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log -1 --format=%H 2>/dev/null
   python3 -c "import jax; print(jax.__version__, jax.devices())"; date -u; } > "$OUT/gpu.txt" 2>&1
 
+# eirm, 3 seeds, under concurrent_runs: $1 its deadline flags, $2 the training flags
+train_eirm() {
+  python experiments/concurrent_runs.py --out /tmp/w/runs --pack "$OUT/runs.tar.gz" --video "$OUT" \
+    $1 --common "$2 --seeds 0,1,2 --no-checkpoint-buffers --checkpoint-every 100000
+                 --total-steps 100000" --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
+}
+
+# the deployed step at batch 1, without and with XLA's command buffers (CUDA graphs) for every
+# op; $1 each run's time box (s)
+act_benches() {
+  echo "== bench_act"; timeout "$1" python experiments/bench_act.py --algos eirm \
+    --encoder-dtype float32 --json "$OUT/bench_act.json"
+  echo "== bench_act, XLA command buffers (CUDA graphs) for every op"
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL --xla_gpu_graph_min_graph_size=1" \
+    timeout "$1" python experiments/bench_act.py --algos eirm --encoder-dtype float32 \
+    --json "$OUT/bench_act_graphs.json"
+}
+
 case "${1:-}" in
 canteen)
   # TRAIN_S (default 400) trades the training budget against the call's exposure to a machine
   # taken back mid-call: 400 s of training is about 9 minutes of call
   T=${TRAIN_S:-400}
-  python experiments/concurrent_runs.py --out /tmp/w/runs --pack "$OUT/runs.tar.gz" --video "$OUT" \
-    --deadline-s $((T + 120)) --video-deadline-s $((T + 185)) --maze-episodes 0 \
-    --common "--scene canteen --seeds 0,1,2 --eval-episodes 100 --no-checkpoint-buffers
-              --checkpoint-every 100000 --total-steps 100000 --time-limit-s $T" \
-    --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
+  train_eirm "--deadline-s $((T + 120)) --video-deadline-s $((T + 185)) --maze-episodes 0" \
+    "--scene canteen --eval-episodes 100 --time-limit-s $T"
   ;;
 multiscene)
-  python experiments/concurrent_runs.py --out /tmp/w/runs --pack "$OUT/runs.tar.gz" --video "$OUT" \
-    --deadline-s 540 --maze-deadline-s 590 --maze-episodes 20 \
-    --common "--scene office,canteen --seeds 0,1,2 --eval-episodes 50 --no-checkpoint-buffers
-              --checkpoint-every 100000 --total-steps 100000 --time-limit-s 400" \
-    --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
+  train_eirm "--deadline-s 540 --maze-deadline-s 590 --maze-episodes 20" \
+    "--scene office,canteen --eval-episodes 50 --time-limit-s 400"
   ;;
 bench)
   # each stage has its own time box, so one slow stage cannot take the others' results with it
@@ -41,12 +53,7 @@ bench)
       --num-envs 1024,4096 --sizes 128x160 --json "$OUT/bench_render.json"
     echo "== bench_env"; timeout 90 python experiments/bench_env.py --scene office --num-envs 4096 \
       --steps 20 --reference-camera --json "$OUT/bench_env.json"
-    echo "== bench_act"; timeout 60 python experiments/bench_act.py --algos eirm \
-      --encoder-dtype float32 --json "$OUT/bench_act.json"
-    echo "== bench_act, XLA command buffers (CUDA graphs) for every op"
-    XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL --xla_gpu_graph_min_graph_size=1" \
-      timeout 60 python experiments/bench_act.py --algos eirm --encoder-dtype float32 \
-      --json "$OUT/bench_act_graphs.json"
+    act_benches 60
     echo "== bench_train (with one profiled chunk per configuration)"
     timeout 170 python experiments/bench_train.py --algos eirm --num-envs 256 --iterations 4 \
       --chunks 3 --batch-size 256,1024 --seeds 1,3 --profile /tmp/prof --json "$OUT/bench_train.json"
@@ -57,12 +64,7 @@ quick)
   {
     echo "== bench_render"; timeout 100 python experiments/bench_render.py --scenes office \
       --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --json "$OUT/bench_render.json"
-    echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
-      --encoder-dtype float32 --json "$OUT/bench_act.json"
-    echo "== bench_act, XLA command buffers (CUDA graphs) for every op"
-    XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL --xla_gpu_graph_min_graph_size=1" \
-      timeout 45 python experiments/bench_act.py --algos eirm --encoder-dtype float32 \
-      --json "$OUT/bench_act_graphs.json"
+    act_benches 45
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
