@@ -147,7 +147,7 @@ def make_controller_evaluator(controller: str, scene: str, episodes: int, image_
     _, init, act_mpc = mpc_cbf.make_policy(env, controller_config)
 
     def act(params, plans, obs, noise_model, k):
-        action, plans = act_mpc(plans, obs, k)
+        action, plans = act_mpc(plans, obs, k, noise_model)
         return action, plans, {}
 
     run = make_episodes(env, episodes, act, init_carry=init, record=record)

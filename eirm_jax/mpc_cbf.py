@@ -124,6 +124,32 @@ class MPCCBFConfig:
     resolve it and its range estimate degrades (measured: bias errors of 1 m and more below
     0.5 m); farther, a pixel spans too much range."""
 
+    scan_matching: bool = True
+    """Localise against the static map with the rangefinder ring as well (a likelihood field,
+    as AMCL's: the distance from each beam's end point to the nearest static footprint). Two
+    parts: a histogram over the odometry's position bias, on a grid inside the bias interval
+    the episode's localisation source declares, accumulating every scan's and every goal
+    sighting's evidence (the bias is constant over an episode); and a local refinement of the
+    position estimate by the scan at each step. False: the marker alone corrects the odometry."""
+    scan_spacing: float = 0.2
+    """Grid spacing of the bias hypotheses (m)."""
+    scan_reach: float = 3.6
+    """Half-width of the bias grid (m); the declared interval cuts it further."""
+    scan_sigma: float = 0.1
+    """Std of a beam end point's distance to the map at the right pose (m): the map's
+    resolution and what the 2-D footprints leave out."""
+    scan_outlier: float = 0.1
+    """Weight of the uniform part of a beam's likelihood (a pedestrian, a mismatch)."""
+    scan_beams: float = 4.0
+    """Independent beams one scan counts for (the ring's beams are correlated: weighting all
+    64 as independent makes the histogram overconfident)."""
+    scan_confidence: float = 0.6
+    """Posterior mass within 0.5 m of the histogram's mode above which its bias is used."""
+    scan_gain: float = 0.5
+    """Pull of the local scan refinement on the position estimate, in [0, 1]."""
+    scan_window: float = 0.4
+    """Half-width of the local refinement's window around the predicted position (m)."""
+
     def __post_init__(self):
         if not 0 < self.sighting_gain <= 1:
             raise invalid("sighting_gain", self.sighting_gain, "0 < sighting_gain <= 1")
@@ -131,6 +157,15 @@ class MPCCBFConfig:
             raise invalid("odometry_gain", self.odometry_gain, "0 <= odometry_gain <= 1")
         if not 0 <= self.sighting_range[0] < self.sighting_range[1]:
             raise invalid("sighting_range", self.sighting_range, "(near, far) with 0 <= near < far")
+        if not 0 <= self.scan_gain <= 1:
+            raise invalid("scan_gain", self.scan_gain, "0 <= scan_gain <= 1")
+        if not 0 < self.scan_confidence <= 1:
+            raise invalid("scan_confidence", self.scan_confidence, "0 < scan_confidence <= 1")
+        for f in ("scan_spacing", "scan_reach", "scan_sigma", "scan_beams", "scan_window"):
+            if not getattr(self, f) > 0:
+                raise invalid(f, getattr(self, f), "> 0")
+        if not 0 < self.scan_outlier < 1:
+            raise invalid("scan_outlier", self.scan_outlier, "0 < scan_outlier < 1")
         if not isinstance(self.sighting_pixels, int) or self.sighting_pixels <= 0:
             raise invalid("sighting_pixels", self.sighting_pixels, "a positive integer")
         for f in ("horizon", "samples", "iterations", "elites"):
@@ -166,6 +201,9 @@ class PlanState:
     bias: jax.Array  # (2,) the odometry's position bias, the mean over the sightings (m)
     sightings: jax.Array  # () frames of this episode in which the goal marker was seen
     started: jax.Array  # () whether `position` has been initialised (at the first step)
+    log_belief: jax.Array  # (M,) log posterior over the bias grid, up to a constant (scan
+    # matching); (1,) zeros without it
+    located: jax.Array  # () whether the bias histogram has been confident yet
 
 
 class GoalSighter:
@@ -206,6 +244,47 @@ class GoalSighter:
         top = jnp.max(jnp.where(mask, self.elevation, -jnp.pi)) + self.half_pixel
         distance = self.height_above_camera / jnp.tan(jnp.clip(top, 1e-2, 1.5))
         return count, bearing, distance
+
+
+class ScanMatcher:
+    """The static map as a likelihood field for the rangefinder ring (the "likelihood field"
+    range model of AMCL): a grid of each point's distance to the nearest static footprint,
+    capped at `cap`, read at the beams' end points for a hypothesised robot position."""
+
+    def __init__(self, env, spacing: float = 0.05, margin: float = 1.0, cap: float = 1.0):
+        x0, x1, y0, y1 = env.geometry.bounds
+        x0, y0 = x0 - margin, y0 - margin
+        self.spacing = float(spacing)
+        self.origin = np.array([x0, y0], np.float32)
+        self.shape = (int(np.ceil((x1 + margin - x0) / spacing)),
+                      int(np.ceil((y1 + margin - y0) / spacing)))
+        xs = x0 + (np.arange(self.shape[0]) + 0.5) * spacing
+        ys = y0 + (np.arange(self.shape[1]) + 0.5) * spacing
+        grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+        field = np.minimum(env.geometry.clearance(grid), cap).reshape(self.shape)
+        self.field = jnp.asarray(field, jnp.float32)
+        angles = np.asarray(env.rangefinder.angles)
+        self.directions = jnp.asarray(np.stack([np.cos(angles), np.sin(angles)], -1), jnp.float32)
+        self.mount = jnp.asarray(env.rangefinder_offset[:2], jnp.float32)
+        self.max_range = env.rangefinder.max_range
+
+    def distance(self, points):
+        """The field at world points (..., 2), nearest cell (outside the grid: its edge)."""
+        ij = jnp.floor((points - self.origin) / self.spacing).astype(jnp.int32)
+        ij = jnp.clip(ij, 0, jnp.array(self.shape) - 1)
+        return self.field[ij[..., 0], ij[..., 1]]
+
+    def log_likelihood(self, positions, heading, ranges, sigma, outlier):
+        """(mean log-likelihood per beam of the scan `ranges` (R,) at each robot position
+        (N, 2) with heading `heading`, number of beams that hit something). A beam's
+        likelihood is exp(-d^2 / 2 sigma^2) + outlier, d its end point's distance to the map;
+        beams at the maximum range (no hit) are left out."""
+        valid = ranges < self.max_range
+        ends = to_world(self.mount + ranges[:, None] * self.directions, heading)  # (R, 2)
+        d = self.distance(positions[:, None, :] + ends[None])  # (N, R)
+        ll = jnp.log(jnp.exp(-0.5 * jnp.square(d / sigma)) + outlier)
+        beams = jnp.sum(valid)
+        return jnp.sum(jnp.where(valid, ll, 0.0), -1) / jnp.maximum(beams, 1), beams
 
 
 class RouteMap:
@@ -315,6 +394,17 @@ class MPCCBF:
                                  "marker (an env with render=True, goal_marker=True); "
                                  "goal_sighting=False plans on odometry alone")
             self.sighter = GoalSighter(env)
+        self.matcher = None
+        if config.scan_matching:
+            self.matcher = ScanMatcher(env)
+            n = int(round(config.scan_reach / config.scan_spacing))
+            g = config.scan_spacing * np.arange(-n, n + 1)
+            self.hypotheses = jnp.asarray(
+                np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2), jnp.float32)
+            k = int(round(config.scan_window / 0.1))
+            g = 0.1 * np.arange(-k, k + 1)
+            self.window = jnp.asarray(np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2),
+                                      jnp.float32)
         self.route = (RouteMap(env.geometry, self.half_width + config.route_margin,
                                config.route_spacing, self.half_width - config.route_margin,
                                config.route_tight_cost) if config.route else None)
@@ -337,8 +427,10 @@ class MPCCBF:
         """The plan of a new episode; with a route, `state` (the episode's first noisy state)
         gives the goal the cost-to-go is computed for."""
         mean = jnp.zeros((self.config.horizon, 2))
+        belief = jnp.zeros(self.hypotheses.shape[:1] if self.matcher is not None else (1,))
         fresh = dict(position=jnp.zeros(2), bias=jnp.zeros(2),
-                     sightings=jnp.zeros((), jnp.int32), started=jnp.zeros((), bool))
+                     sightings=jnp.zeros((), jnp.int32), started=jnp.zeros((), bool),
+                     log_belief=belief, located=jnp.zeros((), bool))
         if self.route is None:
             return PlanState(mean=mean, cost_to_go=jnp.zeros((1, 1)), **fresh)
         if state is None:
@@ -346,29 +438,80 @@ class MPCCBF:
         goal = self._pose_and_goal(state)[3]
         return PlanState(mean=mean, cost_to_go=self.route.cost_to_go(goal), **fresh)
 
-    def correct(self, plan: PlanState, state, frame):
+    @property
+    def localises(self) -> bool:
+        """Whether the controller keeps its own position estimate (`correct` runs each step)."""
+        return self.sighter is not None or self.matcher is not None
+
+    def correct(self, plan: PlanState, state, frame=None, ranges=None, noise_model=None):
         """The plan's position estimate moved to this step, with this frame's sighting of the
-        goal marker (see `MPCCBFConfig.goal_sighting`)."""
+        goal marker (`MPCCBFConfig.goal_sighting`; `frame` (H, W, 3)) and this scan's match
+        against the map (`MPCCBFConfig.scan_matching`; `ranges` (R,) and the episode's declared
+        error model `noise_model`, an `envs.noise.NoiseModel`)."""
         c = self.config
         odometry, heading, _, world_goal = self._pose_and_goal(state)
-        count, bearing, distance = self.sighter.sight(frame)
-        seen = distance * jnp.stack([jnp.cos(bearing), jnp.sin(bearing)])  # camera frame
-        sighted = world_goal - to_world(self.sighter.camera_xy + seen, heading)  # by the sighting
-        lo, hi = c.sighting_range
-        ok = (count >= c.sighting_pixels) & (distance >= lo) & (distance <= hi)
-        n = plan.sightings + ok.astype(jnp.int32)
-        bias = jnp.where(ok, plan.bias + (odometry - sighted - plan.bias) / jnp.maximum(n, 1),
-                         plan.bias)
         # dead reckoning over the last control period, with the measured speed
         moved = plan.position + state[self.v_index] * self.dt * jnp.stack(
             [jnp.cos(heading), jnp.sin(heading)])
         position = jnp.where(plan.started, moved, odometry)
+        n, bias, log_belief = plan.sightings, plan.bias, plan.log_belief
+        ok = jnp.zeros((), bool)
+        gain = jnp.asarray(c.odometry_gain, jnp.float32)
+        located = plan.located
+        if self.sighter is not None:
+            count, bearing, distance = self.sighter.sight(frame)
+            seen = distance * jnp.stack([jnp.cos(bearing), jnp.sin(bearing)])  # camera frame
+            sighted = world_goal - to_world(self.sighter.camera_xy + seen, heading)
+            lo, hi = c.sighting_range
+            ok = (count >= c.sighting_pixels) & (distance >= lo) & (distance <= hi)
+            n = n + ok.astype(jnp.int32)
+            bias = jnp.where(ok, bias + (odometry - sighted - bias) / jnp.maximum(n, 1), bias)
         anchor = jnp.where(n > 0, odometry - bias, odometry)
-        position = position + c.odometry_gain * (anchor - position)
-        gain = jnp.where(plan.sightings == 0, 1.0, c.sighting_gain)
-        position = jnp.where(ok, position + gain * (sighted - position), position)
+        if self.matcher is not None:
+            from envs.noise import POSITION
+
+            std = jnp.max(noise_model.std_high[POSITION])  # the declared per-step noise
+            # the bias histogram: each hypothesis b puts the robot at odometry - b, up to the
+            # per-step noise, which widens the beams' likelihood
+            ll, beams = self.matcher.log_likelihood(
+                odometry - self.hypotheses, heading, ranges,
+                jnp.sqrt(c.scan_sigma ** 2 + std ** 2), c.scan_outlier)
+            log_belief = log_belief + jnp.where(beams >= 8, c.scan_beams * ll, 0.0)
+            if self.sighter is not None:  # a sighting measures the bias directly
+                var = std ** 2 + 0.3 ** 2
+                d2 = jnp.sum(jnp.square(self.hypotheses - (odometry - sighted)), -1)
+                log_belief = log_belief + jnp.where(ok, -0.5 * d2 / var, 0.0)
+            half = 0.5 * c.scan_spacing
+            inside = jnp.all((self.hypotheses >= noise_model.bias_low[POSITION] - half)
+                             & (self.hypotheses <= noise_model.bias_high[POSITION] + half), -1)
+            logp = jnp.where(inside, log_belief, -jnp.inf)
+            log_belief = log_belief - jnp.max(logp)  # keeps it bounded; the posterior is the same
+            p = jax.nn.softmax(logp)
+            mode = self.hypotheses[jnp.argmax(logp)]
+            near = p * (jnp.linalg.norm(self.hypotheses - mode, axis=-1) <= 0.5)
+            mass = jnp.sum(near)
+            estimate = near @ self.hypotheses / jnp.maximum(mass, 1e-12)
+            confident = mass >= c.scan_confidence
+            anchor = jnp.where(confident, odometry - estimate, anchor)
+            gain = jnp.where(confident & ~located, 1.0, gain)  # first located: move there
+            located = located | confident
+        position = position + gain * (anchor - position)
+        if self.matcher is not None:
+            # the local refinement: the scan's posterior over a window around the prediction
+            # (a Gaussian prior of 0.2 m on the prediction's error), its mean
+            cand = position + self.window
+            ll, beams = self.matcher.log_likelihood(cand, heading, ranges, c.scan_sigma,
+                                                    c.scan_outlier)
+            prior = -0.5 * jnp.sum(jnp.square(self.window), -1) / 0.2 ** 2
+            w = jax.nn.softmax(c.scan_beams * ll + prior)
+            refined = w @ cand
+            position = jnp.where(beams >= 8, position + c.scan_gain * (refined - position),
+                                 position)
+        if self.sighter is not None:
+            gain = jnp.where(plan.sightings == 0, 1.0, c.sighting_gain)
+            position = jnp.where(ok, position + gain * (sighted - position), position)
         return plan.replace(position=position, bias=bias, sightings=n,
-                            started=jnp.ones((), bool))
+                            started=jnp.ones((), bool), log_belief=log_belief, located=located)
 
     def _rollout(self, controls):
         """Poses (H, 3) in the current body frame from normalised controls (H, 2)."""
@@ -437,7 +580,7 @@ class MPCCBF:
         c = self.config
         # the position estimate of the goal sightings, or the noisy odometry without them
         position, heading, goal, _ = self._pose_and_goal(
-            state, plan.position if self.sighter is not None else None)
+            state, plan.position if self.localises else None)
         valid = ranges < self.max_range
         obstacles = self.mount + ranges[:, None] * jnp.stack(
             [jnp.cos(self.ray_angles), jnp.sin(self.ray_angles)], -1)
@@ -489,14 +632,21 @@ def make_policy(env, config: MPCCBFConfig = MPCCBFConfig()):
             raise ValueError("MPC-CBF with a route needs the episodes' first observations")
         return jax.vmap(ctrl.init)(obs["state"])
 
-    def act(plans, obs, rng):
+    def act(plans, obs, rng, noise_model=None):
+        """`noise_model`: the episodes' declared error models (`info["noise_model"]`), which
+        scan matching needs."""
         keys = jax.random.split(rng, obs["state"].shape[0])
-        if ctrl.sighter is not None:  # the newest frame of the stack
-            plans = jax.vmap(ctrl.correct)(plans, obs["state"], obs["image"][:, -1])
+        if ctrl.localises:
+            if ctrl.matcher is not None and noise_model is None:
+                raise ValueError("MPC-CBF with scan_matching=True needs the episodes' "
+                                 "noise_model (info['noise_model']) in act")
+            frames = obs["image"][:, -1] if ctrl.sighter is not None else None  # the newest
+            plans = jax.vmap(ctrl.correct)(plans, obs["state"], frames, obs["ranges"],
+                                           noise_model)
         return jax.vmap(ctrl.act)(plans, obs["state"], obs["ranges"], keys)
 
     return ctrl, init, act
 
 
-__all__ = ["GoalSighter", "MPCCBF", "MPCCBFConfig", "PlanState", "RouteMap", "box_distance",
-           "make_policy"]
+__all__ = ["GoalSighter", "MPCCBF", "MPCCBFConfig", "PlanState", "RouteMap", "ScanMatcher",
+           "box_distance", "make_policy"]

@@ -279,9 +279,10 @@ def _measure_ct(plan: Plan, algo: str) -> float:
         _, init, act = mpc_cbf.make_policy(env, controller)
         state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 1),
                                                         jnp.int32(0))
-        fn = jax.jit(lambda p, o, k: act(p, o, k)[0])
+        fn = jax.jit(lambda p, o, n, k: act(p, o, k, n)[0])
         plans = init(1, state.obs)
-        args = lambda i: (plans, state.obs, jax.random.PRNGKey(i))  # noqa: E731
+        args = lambda i: (plans, state.obs, state.info["noise_model"],  # noqa: E731
+                          jax.random.PRNGKey(i))
     else:
         from eirm_jax.checkpoint import load_config_json
         from eirm_jax.config import TrainConfig

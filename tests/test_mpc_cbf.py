@@ -178,7 +178,8 @@ def test_goal_sighting_measures_the_marker_and_the_odometry_bias():
     from envs import noise as noise_lib
 
     env = envs.make("office", image_height=64, image_width=80)
-    ctrl = MPCCBF(env, MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4))
+    ctrl = MPCCBF(env, MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4,
+                                    scan_matching=False))
     with pytest.raises(ValueError, match="goal_sighting"):
         MPCCBF(envs.make("office", render=False, image_height=4, image_width=4), MPCCBFConfig())
     states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
@@ -209,6 +210,47 @@ def test_goal_sighting_measures_the_marker_and_the_odometry_bias():
     assert np.all(err < 0.5), err  # within the success radius after one sighting
     assert np.all(np.asarray(plans.sightings) == seen)
     assert np.all(np.asarray(plans.bias)[~seen] == 0)  # nothing seen: no correction
+
+
+def test_scan_matching_finds_the_odometry_bias_and_the_position():
+    """Localisation against the map: on level-1 and level-2 episodes (1.5-2 m of bias per axis,
+    0.2-0.5 m of per-step noise), standing still at the start, the bias histogram fed ten scans
+    puts its mode within two grid cells of the episode's drawn bias, and the position estimate
+    (whose start is the odometry, 2-3 m off) near the true position. The likelihood field is
+    checked against NumPy: the distance to the nearest footprint at random points."""
+    from envs import noise as noise_lib
+    from eirm_jax.mpc_cbf import ScanMatcher
+
+    env = envs.make("office", render=False, image_height=4, image_width=4)
+    matcher = ScanMatcher(env)
+    rng = np.random.default_rng(5)
+    x0, x1, y0, y1 = env.geometry.bounds
+    pts = rng.uniform([x0, y0], [x1, y1], (300, 2)).astype(np.float32)
+    want = np.minimum(env.geometry.clearance(pts), 1.0)
+    np.testing.assert_allclose(np.asarray(matcher.distance(jnp.asarray(pts))), want,
+                               atol=0.05 * np.sqrt(2) + 1e-5)  # one cell of 0.05 m
+
+    ctrl = MPCCBF(env, MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4,
+                                    goal_sighting=False, route=False))
+    step = jax.jit(jax.vmap(lambda s, a: env.step(s, a), in_axes=(0, None)))
+    correct = jax.jit(jax.vmap(ctrl.correct))
+    for level in ("level1", "level2"):
+        states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+            jax.random.split(jax.random.PRNGKey(8), 16), jnp.int32(noise_lib.regime_index(level)))
+        plans = jax.vmap(lambda s: ctrl.init(s))(states.obs["state"])
+        bias = np.asarray(states.info["noise"].bias[:, :2])  # the episode's drawn bias
+        for _ in range(10):
+            plans = correct(plans, states.obs["state"], None, states.obs["ranges"],
+                            states.info["noise_model"])
+            states = step(states, jnp.array([-1.0, 0.0]))  # zero speed: it stands still
+        p = jax.nn.softmax(jnp.where(jnp.isfinite(plans.log_belief), plans.log_belief, -jnp.inf))
+        mode = np.asarray(ctrl.hypotheses)[np.asarray(jnp.argmax(p, -1))]
+        true = np.asarray(states.metrics["true_position"])
+        bias_err = np.linalg.norm(mode - bias, axis=-1)
+        pos_err = np.linalg.norm(np.asarray(plans.position) - true, axis=-1)
+        odo_err = np.linalg.norm(np.asarray(states.metrics["noisy_position"]) - true, axis=-1)
+        assert np.mean(bias_err < 0.45) >= 0.8, (level, np.round(bias_err, 2))  # 2 cells
+        assert np.median(pos_err) < 0.4 < np.median(odo_err), (level, pos_err, odo_err)
 
 
 def test_controller_cli_refuses_bad_input(capsys):
