@@ -6,7 +6,8 @@ effort over a short horizon, subject to the discrete-time control-barrier condit
 h(s_{k+1}) >= (1 - mu) h(s_k) on the rangefinder's clearance. It acts on what the robot senses,
 as the learners do: the goal from the noisy goal features (dd, dphi) of the noisy odometry, its
 own position from that odometry corrected by the goal marker its camera sees (`GoalSighter`,
-`goal_sighting=True`), the obstacles from the rangefinder ring (their points in the body frame
+`goal_sighting=True`) and by its rangefinder scans matched against the static map
+(`ScanMatcher`, `scan_matching=True`), the obstacles from the rangefinder ring (their points in the body frame
 at the current step, held fixed over the horizon and re-sensed at every step).
 
 Optimiser: the cross-entropy method over control sequences (a sampling method). Why sampling: the
@@ -38,7 +39,8 @@ circumscribed circle ("circle").
 
 Measured (BENCHMARKS.md): office level 0, 32 episodes, SR 0.53 without the route, 0.94 with it
 (margin 0.05 m), no collisions either way; 100 episodes with goal sighting (64 x 80 camera):
-SR 0.87 / 0.44 / 0.46 at levels 0 / 1 / 2, against 0.94 / 0.04 / 0.05 on odometry alone.
+SR 0.87 / 0.44 / 0.46 at levels 0 / 1 / 2, against 0.94 / 0.04 / 0.05 on odometry alone; with
+scan matching as well, SR 0.89 / 0.91 / 0.89 (paper 0.93 / 0.87 / 0.77).
 """
 
 from __future__ import annotations
