@@ -14,6 +14,11 @@ vmapped over the same rays and envs against the whole model with the robot's bod
 cannot restrict a ray to a geom subset; it tests the robot-free geoms plus the robot's, which
 are excluded). mjx.ray materialises rays x geoms per env, so it runs only up to
 --mjx-ray-max-envs. Median of --repeats timed calls after a warm-up.
+
+`--isolate-s T` runs each (scene, size, envs, method) in its own process with a wall limit of
+T seconds, so a method whose compile stalls (as on one H100 at 4,096 envs in session 5: XLA's
+"Very slow compile" of a reduce fusion) is reported as timed out without taking the others'
+rows with it.
 """
 
 from __future__ import annotations
@@ -52,8 +57,13 @@ def poses(env, n: int, seed: int = 0):
     return jnp.asarray(np.column_stack([pts, rng.uniform(-np.pi, np.pi, n)]), jnp.float32)
 
 
+METHODS = ("camera", "caster", "camera_culled", "culled_caster", "mjx.ray")
+
+
 def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
-          mjx_ray: bool) -> list[dict]:
+          mjx_ray: bool, only=None) -> list[dict]:
+    """Rows of every method (or of `only`, one method name) for one scene, size and env count;
+    "vs_camera" is set where the reference camera's row is among them."""
     from mujoco import mjx
 
     env = envs.make(scene, image_height=height, image_width=width, camera_culling=False)
@@ -92,6 +102,11 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
                                                  bodyexclude=robot))(dirs)
             return jnp.where(dist >= 0, dist, 0.0)
         methods["mjx.ray"] = ray_frame
+    if only is not None:
+        if only not in methods:
+            raise SystemExit(f"method {only!r} is not available here (available: "
+                             f"{', '.join(methods)})")
+        methods = {only: methods[only]}
     rows = []
     for name, frame in methods.items():
         fn = over_frames(frame)
@@ -104,10 +119,56 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
                          seconds=t, steps=steps, compile_s=compile_s,
                          geoms=int(cam.caster.num_geoms),
                          device=str(jax.devices()[0].device_kind)))
-    ref = rows[0]["frames_per_s"]
-    for r in rows:
-        r["vs_camera"] = r["frames_per_s"] / ref
+    _ratios(rows)
     return rows
+
+
+def _ratios(rows):
+    ref = [r for r in rows if r["method"] == "camera" and r.get("frames_per_s")]
+    for r in rows:
+        if ref and r.get("frames_per_s"):
+            r["vs_camera"] = r["frames_per_s"] / ref[0]["frames_per_s"]
+
+
+def _isolated(args, scene, size, n, limit_s) -> list[dict]:
+    """One child process per method, each under a wall limit."""
+    import subprocess
+
+    h, w = (int(v) for v in size.split("x"))
+    rows = []
+    for method in METHODS:
+        if method == "mjx.ray" and n > args.mjx_ray_max_envs:
+            continue
+        if method in ("camera_culled", "culled_caster") and h * w < _min_culled_rays():
+            continue
+        cmd = [sys.executable, os.path.abspath(__file__), "--scenes", scene, "--sizes", size,
+               "--num-envs", str(n), "--steps", str(args.steps), "--repeats", str(args.repeats),
+               "--mjx-ray-max-envs", str(args.mjx_ray_max_envs), "--only", method]
+        t0 = time.perf_counter()
+        try:
+            out = subprocess.run(cmd, capture_output=True, text=True, timeout=limit_s)
+        except subprocess.TimeoutExpired:
+            rows.append(dict(scene=scene, num_envs=n, height=h, width=w, method=method,
+                             timed_out=True, limit_s=limit_s))
+            print(json.dumps(rows[-1]), flush=True)
+            continue
+        got = [json.loads(x) for x in out.stdout.splitlines() if x.startswith("{")]
+        if out.returncode != 0 or not got:
+            tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+            rows.append(dict(scene=scene, num_envs=n, height=h, width=w, method=method,
+                             failed=True, error=" / ".join(tail),
+                             seconds_to_fail=time.perf_counter() - t0))
+        else:
+            rows.extend(got)
+        print(json.dumps(rows[-1]), flush=True)
+    _ratios(rows)
+    return rows
+
+
+def _min_culled_rays() -> int:
+    from envs.raycast import CulledCaster
+
+    return CulledCaster.MIN_RAYS
 
 
 def main(argv=None):
@@ -119,26 +180,39 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--mjx-ray-max-envs", type=int, default=1024)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--isolate-s", type=float, default=0.0,
+                    help="run each method in its own process under this wall limit (s)")
+    ap.add_argument("--only", default=None, choices=METHODS, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     rows = []
     for scene in args.scenes.split(","):
         for size in args.sizes.split(","):
             h, w = (int(v) for v in size.split("x"))
             for n in (int(v) for v in args.num_envs.split(",")):
-                for r in bench(scene, n, h, w, args.steps, args.repeats,
-                               n <= args.mjx_ray_max_envs):
-                    rows.append(r)
-                    print(json.dumps(r), flush=True)
+                if args.isolate_s > 0:
+                    rows.extend(_isolated(args, scene, size, n, args.isolate_s))
+                else:
+                    for r in bench(scene, n, h, w, args.steps, args.repeats,
+                                   n <= args.mjx_ray_max_envs, args.only):
+                        rows.append(r)
+                        print(json.dumps(r), flush=True)
                 if args.json:
                     with open(args.json, "w") as f:
                         json.dump(rows, f, indent=1)
     print("\n| scene | HxW | envs | method | frames/s | rays/s | vs camera | compile (s) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['scene']} | {r['height']}x{r['width']} | {r['num_envs']} | {r['method']} | "
-              f"{r['frames_per_s']:,.0f} | {r['rays_per_s']:.3g} | {r['vs_camera']:.2f}x | "
+        head = f"| {r['scene']} | {r['height']}x{r['width']} | {r['num_envs']} | {r['method']} | "
+        if "frames_per_s" not in r:
+            why = (f"timed out (> {r['limit_s']:.0f} s)" if r.get("timed_out")
+                   else f"failed: {r.get('error', '')}")
+            print(head + f"{why} | | | |")
+            continue
+        ratio = f"{r['vs_camera']:.2f}x" if "vs_camera" in r else "-"
+        print(head + f"{r['frames_per_s']:,.0f} | {r['rays_per_s']:.3g} | {ratio} | "
               f"{r['compile_s']:.1f} |")
-    print(f"device: {rows[0]['device']}")
+    devices = [r["device"] for r in rows if "device" in r]
+    print(f"device: {devices[0] if devices else str(jax.devices()[0].device_kind)}")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@
 #
 #     bash experiments/gpu_calls.sh canteen      # issue 9: canteen, eirm, 3 seeds, + a GIF
 #     bash experiments/gpu_calls.sh multiscene   # issue 11: office+canteen, then maze zero-shot
-#     bash experiments/gpu_calls.sh bench        # issue 12: camera, env step, act, learner
+#     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
+#     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
 #
 # Everything goes under $OUT in at most 8 files (the device returns no more): gpu.txt (card,
@@ -46,29 +47,36 @@ multiscene)
   train_eirm "--deadline-s 540 --maze-deadline-s 590 --maze-episodes 20" \
     "--scene office,canteen --eval-episodes 50 --time-limit-s 400"
   ;;
+camera)
+  # each method in its own process under a 60-s limit: at 4,096 envs on one H100 (session 5)
+  # a compile stalled for over 200 s and took every row with it
+  {
+    echo "== bench_render"; timeout 560 python experiments/bench_render.py --scenes office \
+      --num-envs 1024,4096 --sizes 128x160 --isolate-s 60 --mjx-ray-max-envs 1024 \
+      --json "$OUT/bench_render.json"
+  } > "$OUT/log.txt" 2>&1
+  ;;
 bench)
   # each stage has its own time box, so one slow stage cannot take the others' results with it
   {
-    echo "== bench_render"; timeout 170 python experiments/bench_render.py --scenes office,canteen \
-      --num-envs 1024,4096 --sizes 128x160 --json "$OUT/bench_render.json"
-    echo "== bench_env"; timeout 90 python experiments/bench_env.py --scene office --num-envs 4096 \
+    echo "== bench_env"; timeout 120 python experiments/bench_env.py --scene office --num-envs 1024 \
       --steps 20 --reference-camera --json "$OUT/bench_env.json"
-    act_benches 60
     echo "== bench_train (with one profiled chunk per configuration)"
-    timeout 170 python experiments/bench_train.py --algos eirm --num-envs 256 --iterations 4 \
+    timeout 400 python experiments/bench_train.py --algos eirm --num-envs 256 --iterations 4 \
       --chunks 3 --batch-size 256,1024 --seeds 1,3 --profile /tmp/prof --json "$OUT/bench_train.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 quick)
   # the camera and the deployed step only, for a call of about 3 minutes
   {
-    echo "== bench_render"; timeout 100 python experiments/bench_render.py --scenes office \
-      --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --json "$OUT/bench_render.json"
+    echo "== bench_render"; timeout 130 python experiments/bench_render.py --scenes office \
+      --num-envs 1024 --sizes 128x160 --mjx-ray-max-envs 0 --isolate-s 30 \
+      --json "$OUT/bench_render.json"
     act_benches 45
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 canteen|multiscene|bench|quick" >&2; exit 2
+  echo "usage: $0 canteen|multiscene|camera|bench|quick" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
