@@ -50,10 +50,16 @@ multiscene)
 camera)
   # each method in its own process under a 60-s limit: at 4,096 envs on one H100 (session 5)
   # a compile stalled for over 200 s and took every row with it
+  # (on the CPU the same programs compile in about 1 s at 256 and at 4,096 envs); the second
+  # pass turns XLA's GPU autotuning off, a suspect for the stall
   {
-    echo "== bench_render"; timeout 560 python experiments/bench_render.py --scenes office \
-      --num-envs 1024,4096 --sizes 128x160 --isolate-s 60 --mjx-ray-max-envs 1024 \
+    echo "== bench_render"; timeout 260 python experiments/bench_render.py --scenes office \
+      --num-envs 1024,4096 --sizes 128x160 --isolate-s 40 --mjx-ray-max-envs 1024 \
       --json "$OUT/bench_render.json"
+    echo "== bench_render, --xla_gpu_autotune_level=0"
+    XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 200 python experiments/bench_render.py \
+      --scenes office --num-envs 4096 --sizes 128x160 --isolate-s 40 --mjx-ray-max-envs 0 \
+      --json "$OUT/bench_render_noautotune.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 bench)
