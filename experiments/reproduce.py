@@ -73,8 +73,10 @@ SMOKE = dict(image_height=8, image_width=10, num_envs=2, iterations_per_chunk=10
 def smoke_controller():
     from eirm_jax.mpc_cbf import MPCCBFConfig
 
-    # no goal sighting: its camera would render at the test command's 128 x 160 on the CPU
-    return MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4, goal_sighting=False)
+    # no goal sighting (its camera would render at the test command's 128 x 160 on the CPU) and
+    # no scan matching (tests/test_mpc_cbf.py covers both): the smoke run tests the pipeline
+    return MPCCBFConfig(horizon=4, samples=32, iterations=1, elites=4, goal_sighting=False,
+                        scan_matching=False)
 
 
 @dataclasses.dataclass
