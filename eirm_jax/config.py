@@ -181,6 +181,11 @@ class TrainConfig:
     regimes in the replay (NOTES.md item 18)."""
     model_target: str = "noisy"
     """World-model target: "noisy" next state (default) or "true" next state (eq. 17 as printed)."""
+    model_latent: bool = False
+    """Experimental (NOTES.md item 13): the world model also predicts the next visual latent, and
+    a synthetic transition bootstraps from the latent predicted for its own action instead of
+    the real next frame. Only for a method whose actor-critic batches hold model rollouts
+    (mbpo, or --real-ratio below 1)."""
     latent_size: Optional[int] = None
     """Visual latent z size (the encoder's output); default 256 on a GPU, 64 on CPU."""
     hidden_sizes: Optional[tuple[int, ...]] = None
@@ -353,6 +358,11 @@ def validate(c: TrainConfig) -> None:
         if c.method.real_ratio < 1 and c.real_ratio == 1:
             refuse("real_ratio", c.real_ratio,
                    f"< 1 with --algo {c.algo} (it trains on model rollouts)")
+    ratio = c.method.real_ratio if c.real_ratio is None else c.real_ratio
+    if c.model_latent and not (c.model_based and ratio < 1):
+        refuse("model_latent", c.model_latent,
+               f"False with --algo {c.algo} at a real ratio of {ratio} (no model rollouts "
+               "reach its actor-critic batches)")
     if not 0 < c.eta < 1:
         refuse("eta", c.eta, "0 < eta < 1")
     if c.time_limit_s is not None and not c.time_limit_s > 0:

@@ -7,8 +7,8 @@ h(s_{k+1}) >= (1 - mu) h(s_k) on the rangefinder's clearance. It acts on what th
 as the learners do: the goal from the noisy goal features (dd, dphi) of the noisy odometry, its
 own position from that odometry corrected by the goal marker its camera sees (`GoalSighter`,
 `goal_sighting=True`) and by its rangefinder scans matched against the static map
-(`ScanMatcher`, `scan_matching=True`), the obstacles from the rangefinder ring (their points in the body frame
-at the current step, held fixed over the horizon and re-sensed at every step).
+(`ScanMatcher`, `scan_matching=True`), the obstacles from the rangefinder ring (their points in
+the body frame at the current step, held fixed over the horizon and re-sensed at every step).
 
 Optimiser: the cross-entropy method over control sequences (a sampling method). Why sampling: the
 barrier is a minimum over 64 ray points of a box distance, non-smooth and often active, where a

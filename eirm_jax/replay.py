@@ -34,6 +34,7 @@ virtual buffer is laid out by the same groups, (G, V / G).
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -60,6 +61,8 @@ class Transitions:
     terminal: jax.Array  # (B,) 1: no bootstrap (success or collision)
     mask: jax.Array  # (B,) 1: a real, usable sample
     virtual: jax.Array  # (B,) 1 for synthetic transitions
+    next_latent: Optional[jax.Array] = None  # (B, L) the model's next visual latent (the
+    # synthetic samples of a latent-predicting model; zeros for real ones), else None
 
 
 @struct.dataclass
@@ -222,16 +225,21 @@ class VirtualBuffer:
     terminal: jax.Array  # (G, n)
     cursor: jax.Array  # int32 (), shared by the groups
     count: jax.Array
+    next_latent: Optional[jax.Array] = None  # (G, n, L) the model's predicted next visual
+    # latent (a latent-predicting model, `EnsembleWorldModel.predict_latent`), else None
 
     @classmethod
-    def create(cls, size: int, groups: int, state_size: int, action_size: int) -> "VirtualBuffer":
+    def create(cls, size: int, groups: int, state_size: int, action_size: int,
+               latent_size: int = 0) -> "VirtualBuffer":
+        """`latent_size` > 0: the transitions also hold a predicted next latent."""
         n = max(size // groups, 1)
         z = lambda *s: jnp.zeros((groups, n) + s, jnp.float32)  # noqa: E731
         i = jnp.zeros((groups, n), jnp.int32)
         return cls(row=i, env=i, time=i, state=z(state_size), true_state=z(state_size),
                    action=z(action_size), reward=z(), cost=z(), risk=z(), collision=z(),
                    next_state=z(state_size), next_true_state=z(state_size), terminal=z(),
-                   cursor=jnp.int32(0), count=jnp.int32(0))
+                   cursor=jnp.int32(0), count=jnp.int32(0),
+                   next_latent=z(latent_size) if latent_size else None)
 
     @property
     def per_group(self) -> int:
@@ -267,7 +275,8 @@ class VirtualBuffer:
                 collision=vb.collision[i], steps=jnp.ones(i.shape),
                 next_image=rb._stack((row + 1) % rb.rows, env, ep + 1),
                 next_state=vb.next_state[i], next_true_state=vb.next_true_state[i],
-                terminal=vb.terminal[i], mask=mask, virtual=jnp.ones(i.shape))
+                terminal=vb.terminal[i], mask=mask, virtual=jnp.ones(i.shape),
+                next_latent=None if vb.next_latent is None else vb.next_latent[i])
 
         vaxes = self.replace(**{f.name: (None if f.name in ("cursor", "count") else 0)
                                 for f in dataclasses.fields(self)})

@@ -133,6 +133,10 @@ class Trainer:
                              f"--num-envs={c.num_envs} and --n-step={c.n_step}; allowed: at "
                              f"least {(8 + c.n_step) * c.num_envs} ({8 + c.n_step} rows per env)")
         self.model: Optional[EnsembleWorldModel] = None
+        # --model-latent: the model predicts the next visual latent too, so that a synthetic
+        # transition's bootstrap sees its synthetic action (NOTES.md item 13; validate() refuses
+        # it where no rollouts reach the actor-critic)
+        self.predict_latent = bool(c.model_latent)
         if c.model_based:
             self.model = EnsembleWorldModel(
                 self.state_size, c.latent_size, ACTION_SIZE,
@@ -140,7 +144,8 @@ class Trainer:
                                  learning_rate=c.model_lr, batch_size=c.model_batch_size,
                                  position_indices=envs.nav_env.POSITION_INDICES,
                                  target=c.model_target),
-                context_size=CONTEXT_SIZE if c.model_noise_context else 0)
+                context_size=CONTEXT_SIZE if c.model_noise_context else 0,
+                predict_latent=self.predict_latent)
         self.regimes = self.base_env.regimes  # regime index -> declared noise model
         # the training noise schedule: regimes as indices (episode state, see envs.noise)
         self.base_regime = noise_lib.regime_index(c.noise)
@@ -182,7 +187,8 @@ class Trainer:
         if self.model is not None:
             model = self.model.init_train_state(k_model)
             virtual = VirtualBuffer.create(c.virtual_buffer_size, self.groups, self.state_size,
-                                           ACTION_SIZE)
+                                           ACTION_SIZE,
+                                           c.latent_size if self.predict_latent else 0)
         return TrainState(
             params=params, critic_opt=self.critic_tx.init(critic_params),
             actor_opt=self.actor_tx.init(params.actor), alpha_opt=self.alpha_tx.init(params.log_alpha),
@@ -309,10 +315,13 @@ class Trainer:
         t = ts.real.sample(rng, n * b, self.groups)  # bootstrap: with replacement, per member
         z = jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.image))
         target = t.next_state if m.target == "noisy" else t.next_true_state
+        next_z = (jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.next_image))
+                  if self.predict_latent else None)
         batch = WorldModelBatch(state=t.state, latent=z, action=t.action,
                                 delta=target - t.state, cost=t.cost, termination=t.collision,
                                 mask=t.mask,
-                                context=self.model_context(self.regimes.model(t.regime)))
+                                context=self.model_context(self.regimes.model(t.regime)),
+                                next_latent=next_z)
         return jax.tree.map(lambda x: x.reshape((n, b) + x.shape[1:]), batch)
 
     def _train_model(self, ts: TrainState, rng):
@@ -390,9 +399,10 @@ class Trainer:
             risk = self.eirm_from_pl(pl, cost_p)
         else:
             risk = cost_p
+        latent = {"next_latent": traj["next_latent"]} if self.predict_latent else {}
         traj = dict(state=s, true_state=s_true, action=a, reward=reward, cost=cost_p, risk=risk,
                     collision=termination, next_state=nxt, next_true_state=nxt_true,
-                    terminal=terminal, alive=keep)
+                    terminal=terminal, alive=keep, **latent)
         h = c.rollout_horizon
         per = c.rollout_batch // g
 
@@ -415,6 +425,9 @@ class Trainer:
         if self.n_virtual == 0:
             return real
         virtual = ts.virtual.sample(k_virt, self.n_virtual, ts.real, ts.iteration)
+        if virtual.next_latent is not None:  # real samples bootstrap from their next image
+            real = real.replace(next_latent=jnp.zeros_like(virtual.next_latent[:1]).repeat(
+                self.n_real, 0))
         return concat(real, virtual)
 
     def _update(self, ts: TrainState, rng):
@@ -429,8 +442,11 @@ class Trainer:
         image = random_shift(k_aug, batch.image, c.augment_pad)
         next_image = random_shift(k_aug_next, batch.next_image, c.augment_pad)
 
-        # targets, with the EMA encoder, bootstrapped `steps` real steps ahead
+        # targets, with the EMA encoder, bootstrapped `steps` real steps ahead; a synthetic
+        # sample of a latent-predicting model from the latent the model predicts for its action
         z_next = nets.encode(p.target_encoder, next_image)
+        if batch.next_latent is not None:
+            z_next = jnp.where(batch.virtual[:, None] > 0, batch.next_latent, z_next)
         f_next = nets.features(z_next, batch.next_state)
         next_dist = nets.policy(p.actor, f_next)
         a_next, logp_next = next_dist.sample_and_log_prob(seed=k_next)

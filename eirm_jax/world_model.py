@@ -131,11 +131,14 @@ class _Member(nn.Module):
     hidden_sizes: tuple[int, ...]
     min_log_var: float
     max_log_var: float
+    latent_out: int = 0  # > 0: a deterministic head for the next visual latent's change
 
     @nn.compact
     def __call__(self, x):
         for width in self.hidden_sizes:
             x = nn.silu(nn.Dense(width)(x))
+        dz = (nn.Dense(self.latent_out, name="latent")(x) if self.latent_out
+              else jnp.zeros(x.shape[:-1] + (0,), x.dtype))
         mean = nn.Dense(self.out_size)(x)
         raw = nn.Dense(self.out_size)(x)
         logits = nn.Dense(2)(x)  # safety cost c_t and failure termination (collision)
@@ -145,7 +148,7 @@ class _Member(nn.Module):
                         (self.out_size,))
         log_var = hi - jax.nn.softplus(hi - raw)
         log_var = lo + jax.nn.softplus(log_var - lo)
-        return mean, log_var, logits
+        return mean, log_var, logits, dz
 
 
 @struct.dataclass
@@ -163,6 +166,8 @@ class Prediction:
     variance: jax.Array  # (N, ..., S)
     cost_probability: jax.Array  # (N, ...) safety cost c_t (eq. 16)
     termination_probability: jax.Array  # (N, ...) the step ends in a collision
+    latent_delta: jax.Array  # (N, ..., L) change of the visual latent; L = 0 unless the
+    # model predicts latents (`EnsembleWorldModel.predict_latent`)
 
 
 @struct.dataclass
@@ -177,6 +182,8 @@ class WorldModelBatch:
     termination: jax.Array  # (N, B) 1 when the step ended in a collision
     mask: jax.Array  # (N, B) 1 for valid samples
     context: Optional[jax.Array] = None  # (N, B, C) for a model with context_size C > 0
+    next_latent: Optional[jax.Array] = None  # (N, B, L) the next image's latent, for a model
+    # with predict_latent
 
 
 @struct.dataclass
@@ -196,6 +203,11 @@ class EnsembleWorldModel:
     config: WorldModelConfig = WorldModelConfig()
     context_size: int = 0
     """Size of an extra, un-normalised input (0: none); see the module doc."""
+    predict_latent: bool = False
+    """Also predict the change of the visual latent (a deterministic head per member, trained
+    by squared error against the latent of the next image). Synthetic transitions then carry
+    a next latent that depends on the synthetic action, for a critic that bootstraps from it
+    (mbpo's model rollouts; NOTES.md). The protection level reads the state head only."""
 
     @property
     def normalized_size(self) -> int:
@@ -208,7 +220,8 @@ class EnsembleWorldModel:
     @property
     def _net(self) -> _Member:
         c = self.config
-        return _Member(self.state_size, tuple(c.hidden_sizes), c.min_log_var, c.max_log_var)
+        return _Member(self.state_size, tuple(c.hidden_sizes), c.min_log_var, c.max_log_var,
+                       latent_out=self.latent_size if self.predict_latent else 0)
 
     @property
     def optimizer(self) -> optax.GradientTransformation:
@@ -258,20 +271,21 @@ class EnsembleWorldModel:
         x = params.input_norm.normalize(jnp.concatenate(parts[:3], -1))
         return jnp.concatenate([x] + parts[3:], -1)
 
-    def _denormalize(self, params, mean_n, log_var, logits) -> Prediction:
+    def _denormalize(self, params, mean_n, log_var, logits, dz) -> Prediction:
         out = params.output_norm
         p = jax.nn.sigmoid(logits)
         return Prediction(mean=out.mean + mean_n * out.std,
                           variance=jnp.exp(log_var) * out.std ** 2,
-                          cost_probability=p[..., 0], termination_probability=p[..., 1])
+                          cost_probability=p[..., 0], termination_probability=p[..., 1],
+                          latent_delta=dz)
 
     def predict(self, params: WorldModelParams, state, latent, action,
                 context=None) -> Prediction:
         """All members on the same inputs (..., S), (..., L), (..., A) [, (..., C)] ->
         (N, ..., S)."""
         x = self._inputs(params, state, latent, action, context)
-        mean_n, log_var, logit = jax.vmap(self._net.apply, in_axes=(0, None))(params.networks, x)
-        return self._denormalize(params, mean_n, log_var, logit)
+        heads = jax.vmap(self._net.apply, in_axes=(0, None))(params.networks, x)
+        return self._denormalize(params, *heads)
 
     # ------------------------------------------------------------------ learning (eq. 17)
     def loss(self, networks, params: WorldModelParams, batch: WorldModelBatch):
@@ -280,7 +294,7 @@ class EnsembleWorldModel:
         c = self.config
         x = jax.vmap(self._inputs, in_axes=(None, 0, 0, 0, 0))(
             params, batch.state, batch.latent, batch.action, batch.context)  # (N, B, in)
-        mean_n, log_var, logit = jax.vmap(self._net.apply)(networks, x)
+        mean_n, log_var, logit, dz = jax.vmap(self._net.apply)(networks, x)
         y = params.output_norm.normalize(batch.delta)
         w = batch.mask / jnp.maximum(jnp.sum(batch.mask, axis=1, keepdims=True), 1.0)  # (N, B)
         nll = 0.5 * jnp.mean((y - mean_n) ** 2 * jnp.exp(-log_var) + log_var, axis=-1)
@@ -292,8 +306,17 @@ class EnsembleWorldModel:
                                            - jnp.sum(p["min_log_var"], -1))
         total = jnp.sum(nll + c.cost_weight * bce + bounds)
         mse = jnp.sum(w * jnp.mean((y - mean_n) ** 2, -1), axis=1)
-        return total, {"model/nll": jnp.mean(nll), "model/cost_bce": jnp.mean(bce),
-                       "model/mse_normalized": jnp.mean(mse)}
+        metrics = {"model/nll": jnp.mean(nll), "model/cost_bce": jnp.mean(bce),
+                   "model/mse_normalized": jnp.mean(mse)}
+        if self.predict_latent:
+            if batch.next_latent is None:
+                raise ValueError("a model with predict_latent=True trains on next_latent; the "
+                                 "batch has none")
+            target = jax.lax.stop_gradient(batch.next_latent - batch.latent)
+            latent_mse = jnp.sum(w * jnp.mean((dz - target) ** 2, -1), axis=1)  # (N,)
+            total = total + jnp.sum(latent_mse)
+            metrics["model/latent_mse"] = jnp.mean(latent_mse)
+        return total, metrics
 
     def train_step(self, ts: WorldModelTrainState, batch: WorldModelBatch
                    ) -> tuple[WorldModelTrainState, dict]:
@@ -338,29 +361,36 @@ class EnsembleWorldModel:
         delta = mean + jnp.sqrt(var) * jax.random.normal(k_eps, mean.shape)
         cost = jax.random.bernoulli(k_cost, p).astype(jnp.float32)
         term = jax.random.bernoulli(k_term, p_term).astype(jnp.float32)
-        return {"next_state": state + delta, "mean_delta": mean, "cost_probability": p,
-                "cost": cost, "termination": term, "member": member}
+        out = {"next_state": state + delta, "mean_delta": mean, "cost_probability": p,
+               "cost": cost, "termination": term, "member": member}
+        if self.predict_latent:  # the latent is a tanh output: keep it in (-1, 1)
+            out["next_latent"] = jnp.clip(latent + pick(pred.latent_delta), -1.0, 1.0)
+        return out
 
     def rollout(self, params: WorldModelParams, rng: jax.Array, state, latent,
                 policy: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], horizon: int,
                 context=None, next_input: Optional[Callable] = None):
         """k-step synthetic rollouts from (B, S) start states under `policy(rng, state, latent)`.
 
-        The visual latent (and the context) is held at its start value over the short horizon
-        (the model predicts
-        the low-dimensional state only). Returns a dict of (horizon, B, ...) arrays: `state`,
-        `action`, `next_state`, `mean_delta`, `cost_probability`, `cost`, `termination`,
-        `member`. `next_input(out, state)` gives the next step's input state from a step's
-        output (default `out["next_state"]`; the trainer's true-state target adds the source's
-        noise back, since the model reads noisy states).
+        The visual latent (and the context) is held at its start value over the short horizon,
+        unless the model predicts latents (`predict_latent`: the latent then steps with the
+        state, and `latent`, `next_latent` join the output). Returns a dict of (horizon, B, ...)
+        arrays: `state`, `action`, `next_state`, `mean_delta`, `cost_probability`, `cost`,
+        `termination`, `member`. `next_input(out, state)` gives the next step's input state from
+        a step's output (default `out["next_state"]`; the trainer's true-state target adds the
+        source's noise back, since the model reads noisy states).
         """
 
-        def body(s, k):
+        def body(carry, k):
+            s, lat = carry
             k_pi, k_m = jax.random.split(k)
-            a = policy(k_pi, s, latent)
-            out = self.sample_next(params, k_m, s, latent, a, context)
+            a = policy(k_pi, s, lat)
+            out = self.sample_next(params, k_m, s, lat, a, context)
             nxt = out["next_state"] if next_input is None else next_input(out, s)
-            return nxt, dict(out, state=s, action=a)
+            if self.predict_latent:
+                out["latent"] = jnp.broadcast_to(lat, out["next_latent"].shape)
+                lat = out["next_latent"]
+            return (nxt, lat), dict(out, state=s, action=a)
 
-        _, traj = jax.lax.scan(body, state, jax.random.split(rng, horizon))
+        _, traj = jax.lax.scan(body, (state, latent), jax.random.split(rng, horizon))
         return traj

@@ -5,6 +5,7 @@
 #
 #     bash experiments/gpu_calls.sh canteen      # issue 9: canteen, eirm, 3 seeds, + a GIF
 #     bash experiments/gpu_calls.sh multiscene   # issue 11: office+canteen, then maze zero-shot
+#     bash experiments/gpu_calls.sh mbpo         # issue 9: mbpo, 3 seeds, +- --model-latent
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
@@ -47,6 +48,16 @@ multiscene)
   train_eirm "--deadline-s 540 --maze-deadline-s 590 --maze-episodes 20" \
     "--scene office,canteen --eval-episodes 50 --time-limit-s 400"
   ;;
+mbpo)
+  # mbpo as built and with the next-latent model (NOTES.md item 13), 3 seeds each, sharing the
+  # card (each process at 45 % of its memory)
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 python experiments/concurrent_runs.py --out /tmp/w/runs \
+    --pack "$OUT/runs.tar.gz" --deadline-s 500 --maze-episodes 0 \
+    --common "--scene office --seeds 0,1,2 --eval-episodes 100 --no-checkpoint-buffers
+              --checkpoint-every 100000 --total-steps 100000 --time-limit-s 360" \
+    --job "mbpo::--algo mbpo" --job "mbpo_latent::--algo mbpo --model-latent" \
+    > "$OUT/log.txt" 2>&1
+  ;;
 camera)
   # each method in its own process under a 60-s limit: at 4,096 envs on one H100 (session 5)
   # a compile stalled for over 200 s and took every row with it
@@ -82,7 +93,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 canteen|multiscene|camera|bench|quick" >&2; exit 2
+  echo "usage: $0 canteen|multiscene|mbpo|camera|bench|quick" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"

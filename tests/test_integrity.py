@@ -247,6 +247,53 @@ def test_sampler_and_rollout(trained):
     assert np.asarray(nxt).var(0).mean() == pytest.approx(total_var, rel=0.25)
 
 
+def test_latent_head_learns_the_next_latent_and_rollouts_step_it():
+    """A model with predict_latent (mbpo's rollouts): on a toy whose latent moves with the
+    action (z' = z + 0.3 a), the latent head's error falls below that of holding z still, the
+    sampled next latent follows the action, the rollout chains it, and a batch without the
+    next latent is refused."""
+    from eirm_jax.world_model import WorldModelBatch
+
+    model = EnsembleWorldModel(S, 2, A, WorldModelConfig(hidden_sizes=(32,), batch_size=64,
+                                                         ensemble_size=2,
+                                                         position_indices=(0, 1)),
+                               predict_latent=True)
+    rng = np.random.default_rng(4)
+    s, a, delta, cost = _toy_data(rng, 2000)
+    z = rng.uniform(-0.5, 0.5, (len(s), 2)).astype(np.float32)
+    z_next = z + 0.3 * a
+    ts = model.init_train_state(jax.random.PRNGKey(0))
+    ts = ts.replace(params=model.update_normalizers(ts.params, s, z, a, delta))
+    data = tuple(jnp.asarray(x) for x in (s, z, a, delta, cost, z_next))
+
+    def batch(idx):
+        bs, bz, ba, bd, bc, bn = (x[idx] for x in data)
+        return WorldModelBatch(state=bs, latent=bz, action=ba, delta=bd, cost=bc, termination=bc,
+                               mask=jnp.ones(idx.shape), next_latent=bn)
+
+    @jax.jit
+    def train(ts, key):
+        def body(ts, k):
+            return model.train_step(ts, batch(model.bootstrap_indices(k, len(s))))
+        return jax.lax.scan(body, ts, jax.random.split(key, 2000))
+
+    ts, metrics = train(ts, jax.random.PRNGKey(1))
+    hold = float(np.mean((0.3 * a) ** 2))  # the error of predicting no change
+    assert float(metrics["model/latent_mse"][-50:].mean()) < 0.1 * hold
+    zero = jnp.zeros((2, 2))
+    acts = jnp.array([[-1.0], [1.0]])
+    out = model.sample_next(ts.params, jax.random.PRNGKey(2), jnp.zeros((2, S)), zero, acts)
+    np.testing.assert_allclose(np.asarray(out["next_latent"]), 0.3 * np.asarray(acts) * np.ones(
+        (1, 2)), atol=0.08)
+    traj = model.rollout(ts.params, jax.random.PRNGKey(3), jnp.zeros((2, S)), zero,
+                         lambda k, st, lat: acts, horizon=2)
+    np.testing.assert_allclose(traj["latent"][1], traj["next_latent"][0])  # chained
+    assert float(traj["next_latent"][1][1, 0]) > float(traj["next_latent"][0][1, 0])
+    with pytest.raises(ValueError, match="next_latent"):
+        idx = model.bootstrap_indices(jax.random.PRNGKey(4), len(s))
+        model.loss(ts.params.networks, ts.params, batch(idx).replace(next_latent=None))
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="ensemble_size=1"):
         WorldModelConfig(ensemble_size=1)

@@ -65,3 +65,34 @@ def test_success_is_judged_on_the_true_distance(setup):
     assert at_goal.sum() > 0
     assert np.all(at_goal[far])  # a success far away is one at the goal too ...
     assert far.sum() < at_goal.sum()  # ... but the noise alone no longer hands it out
+
+
+def test_latent_model_rollouts_carry_a_next_latent_to_the_batch():
+    """--model-latent: the virtual buffer holds the model's next latent, the actor-critic batch
+    carries it for its synthetic samples (zeros for the real ones), and a model without it
+    leaves the field out."""
+    import dataclasses
+
+    cfg, _ = resolve(TrainConfig(scene="office", algo="mbpo", noise="high", model_latent=True,
+                                 **SIZES), "cpu")
+    trainer = Trainer(cfg)
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    assert ts.virtual.next_latent.shape[-1] == cfg.latent_size
+    ts = _fill(ts, 0.5, 0.5, 0)
+    ts = ts.replace(virtual=jax.jit(trainer._rollouts)(ts, jax.random.PRNGKey(1)))
+    n = cfg.rollout_batch * cfg.rollout_horizon // trainer.groups
+    written = np.asarray(ts.virtual.next_latent[:, :n])
+    assert np.all(np.abs(written) <= 1) and np.abs(written).sum() > 0  # predicted, in (-1, 1)
+    batch = jax.jit(trainer._sample_batch)(ts, jax.random.PRNGKey(2))
+    virtual = np.asarray(batch.virtual) > 0
+    assert virtual.any() and (~virtual).any()
+    assert np.all(np.asarray(batch.next_latent)[~virtual] == 0)
+    # the update bootstraps the synthetic samples from it: a changed prediction changes the
+    # critic's loss (the real samples' targets do not read it)
+    update = jax.jit(trainer._update)
+    key = jax.random.PRNGKey(3)
+    base = update(ts, key)[1]["loss/critic"]
+    moved = ts.replace(virtual=ts.virtual.replace(next_latent=-ts.virtual.next_latent))
+    assert np.isfinite(float(base)) and float(update(moved, key)[1]["loss/critic"]) != float(base)
+    plain = Trainer(dataclasses.replace(cfg, model_latent=False))
+    assert jax.eval_shape(plain.init, jax.random.PRNGKey(0)).virtual.next_latent is None

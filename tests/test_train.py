@@ -181,6 +181,7 @@ def test_bad_flags_are_refused(open_scene, capsys, tmp_path):
              (["--gamma", "1.0"], "--gamma=1.0"), (["--seeds", "0,x"], "--seeds='0,x'"),
              (["--algo", "sac", "--shield", "True"], "--shield=True"),
              (["--algo", "mbpo", "--real-ratio", "1.0"], "--real-ratio=1.0"),
+             (["--algo", "eirm", "--model-latent"], "--model-latent=True"),
              (["--encoder-dtype", "float16"], "--encoder-dtype='float16'"),
              (["--coordinator", "localhost:8476", "--num-processes", "2", "--process-id", "2"],
               "--process-id=2"),
