@@ -18,7 +18,9 @@ SIZES = dict(image_height=8, image_width=10, num_envs=4, buffer_size=64, virtual
 
 @pytest.fixture(scope="module")
 def setup():
-    cfg, _ = resolve(TrainConfig(scene="office", algo="mbpo", noise="high", **SIZES), "cpu")
+    # with --model-latent, so that one compiled trainer also serves the latent test below
+    cfg, _ = resolve(TrainConfig(scene="office", algo="mbpo", noise="high", model_latent=True,
+                                 **SIZES), "cpu")
     trainer = Trainer(cfg)
     assert trainer.n_virtual > 0
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
@@ -67,19 +69,17 @@ def test_success_is_judged_on_the_true_distance(setup):
     assert far.sum() < at_goal.sum()  # ... but the noise alone no longer hands it out
 
 
-def test_latent_model_rollouts_carry_a_next_latent_to_the_batch():
+def test_latent_model_rollouts_carry_a_next_latent_to_the_batch(setup):
     """--model-latent: the virtual buffer holds the model's next latent, the actor-critic batch
-    carries it for its synthetic samples (zeros for the real ones), and a model without it
-    leaves the field out."""
+    carries it for its synthetic samples (zeros for the real ones), the critic's loss reads it,
+    and a model without it leaves the field out."""
     import dataclasses
 
-    cfg, _ = resolve(TrainConfig(scene="office", algo="mbpo", noise="high", model_latent=True,
-                                 **SIZES), "cpu")
-    trainer = Trainer(cfg)
-    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    trainer, ts, rollouts = setup
+    cfg = trainer.config
     assert ts.virtual.next_latent.shape[-1] == cfg.latent_size
     ts = _fill(ts, 0.5, 0.5, 0)
-    ts = ts.replace(virtual=jax.jit(trainer._rollouts)(ts, jax.random.PRNGKey(1)))
+    ts = ts.replace(virtual=rollouts(ts, jax.random.PRNGKey(1)))
     n = cfg.rollout_batch * cfg.rollout_horizon // trainer.groups
     written = np.asarray(ts.virtual.next_latent[:, :n])
     assert np.all(np.abs(written) <= 1) and np.abs(written).sum() > 0  # predicted, in (-1, 1)
