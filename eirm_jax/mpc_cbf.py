@@ -40,7 +40,8 @@ circumscribed circle ("circle").
 Measured (BENCHMARKS.md): office level 0, 32 episodes, SR 0.53 without the route, 0.94 with it
 (margin 0.05 m), no collisions either way; 100 episodes with goal sighting (64 x 80 camera):
 SR 0.87 / 0.44 / 0.46 at levels 0 / 1 / 2, against 0.94 / 0.04 / 0.05 on odometry alone; with
-scan matching as well, SR 0.89 / 0.91 / 0.89 (paper 0.93 / 0.87 / 0.77).
+scan matching as well, SR 0.89 / 0.91 / 0.89 (0.90 / 0.91 / 0.90 at 128 x 160; paper 0.93 /
+0.87 / 0.77).
 """
 
 from __future__ import annotations
