@@ -279,8 +279,9 @@ def _measure_ct(plan: Plan, algo: str) -> float:
         size = dict(image_height=8, image_width=10) if plan.smoke else {}  # the paper's camera
         env = envs.make(plan.scene, render=controller.goal_sighting, **size)
         _, init, act = mpc_cbf.make_policy(env, controller)
-        state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 1),
-                                                        jnp.int32(0))
+        # jitted: an eager vmap of the MJX reset dispatches its ops one by one (23 s on the CPU)
+        state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+            jax.random.split(jax.random.PRNGKey(0), 1), jnp.int32(0))
         fn = jax.jit(lambda p, o, n, k: act(p, o, k, n)[0])
         plans = init(1, state.obs)
         args = lambda i: (plans, state.obs, state.info["noise_model"],  # noqa: E731
@@ -455,10 +456,11 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         saved = np.load(cache)
         env = envs.make("maze", image_height=8, image_width=10, render=False)
         k_reset = jax.random.split(jax.random.PRNGKey(20_000))[0]  # the evaluator's episode 0
+        reset = jax.jit(env.reset)  # one compilation for the three levels (the regime is data)
         for ax, lvl in zip(axes, LEVELS):
             alive = saved[f"{lvl}/alive"] > 0
-            st0 = jax.jit(env.reset)(jax.random.split(k_reset, alive.shape[1])[0],
-                                     jnp.int32(noise_lib.regime_index(lvl)))
+            st0 = reset(jax.random.split(k_reset, alive.shape[1])[0],
+                        jnp.int32(noise_lib.regime_index(lvl)))
             scratch = plt.figure()
             draw(env, st0, ax, scratch.gca())
             plt.close(scratch)
