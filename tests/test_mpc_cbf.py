@@ -186,7 +186,8 @@ def test_goal_sighting_measures_the_marker_and_the_odometry_bias():
         jax.random.split(jax.random.PRNGKey(3), 48), jnp.int32(noise_lib.regime_index("level2")))
     frames = states.obs["image"][:, -1]
     count, bearing, distance = jax.vmap(ctrl.sighter.sight)(frames)
-    plans = jax.vmap(lambda s, f: ctrl.correct(ctrl.init(s), s, f))(states.obs["state"], frames)
+    plans = jax.jit(jax.vmap(lambda s, f: ctrl.correct(ctrl.init(s), s, f)))(states.obs["state"],
+                                                                          frames)
     true = np.asarray(states.metrics["true_position"])
     goal = np.asarray(states.info["goal"])
     seen = np.asarray(count) >= 3
