@@ -249,22 +249,40 @@ class GoalSighter:
         return count, bearing, distance
 
 
+def _cell_grid(bounds, spacing: float, margin: float = 0.0):
+    """A grid of square cells over `bounds` (x0, x1, y0, y1) widened by `margin` on each side:
+    (origin (2,), shape (nx, ny), cell centres (nx * ny, 2), x-major)."""
+    x0, x1, y0, y1 = bounds
+    x0, y0, x1, y1 = x0 - margin, y0 - margin, x1 + margin, y1 + margin
+    shape = (int(np.ceil((x1 - x0) / spacing)), int(np.ceil((y1 - y0) / spacing)))
+    xs = x0 + (np.arange(shape[0]) + 0.5) * spacing
+    ys = y0 + (np.arange(shape[1]) + 0.5) * spacing
+    centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    return np.array([x0, y0], np.float32), shape, centres
+
+
+def _cell_of(points, origin, spacing: float, shape):
+    """Integer cell indices (..., 2) of world points, clipped to the grid (outside: its edge)."""
+    ij = jnp.floor((points - origin) / spacing).astype(jnp.int32)
+    return jnp.clip(ij, 0, jnp.array(shape) - 1)
+
+
+def _offsets(spacing: float, half: float) -> jax.Array:
+    """The (M, 2) square grid of 2-D offsets at `spacing` within +-`half`, zero included."""
+    g = spacing * np.arange(-int(round(half / spacing)), int(round(half / spacing)) + 1)
+    return jnp.asarray(np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2),
+                       jnp.float32)
+
+
 class ScanMatcher:
     """The static map as a likelihood field for the rangefinder ring (the "likelihood field"
     range model of AMCL): a grid of each point's distance to the nearest static footprint,
     capped at `cap`, read at the beams' end points for a hypothesised robot position."""
 
     def __init__(self, env, spacing: float = 0.05, margin: float = 1.0, cap: float = 1.0):
-        x0, x1, y0, y1 = env.geometry.bounds
-        x0, y0 = x0 - margin, y0 - margin
         self.spacing = float(spacing)
-        self.origin = np.array([x0, y0], np.float32)
-        self.shape = (int(np.ceil((x1 + margin - x0) / spacing)),
-                      int(np.ceil((y1 + margin - y0) / spacing)))
-        xs = x0 + (np.arange(self.shape[0]) + 0.5) * spacing
-        ys = y0 + (np.arange(self.shape[1]) + 0.5) * spacing
-        grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
-        field = np.minimum(env.geometry.clearance(grid), cap).reshape(self.shape)
+        self.origin, self.shape, centres = _cell_grid(env.geometry.bounds, spacing, margin)
+        field = np.minimum(env.geometry.clearance(centres), cap).reshape(self.shape)
         self.field = jnp.asarray(field, jnp.float32)
         angles = np.asarray(env.rangefinder.angles)
         self.directions = jnp.asarray(np.stack([np.cos(angles), np.sin(angles)], -1), jnp.float32)
@@ -273,8 +291,7 @@ class ScanMatcher:
 
     def distance(self, points):
         """The field at world points (..., 2), nearest cell (outside the grid: its edge)."""
-        ij = jnp.floor((points - self.origin) / self.spacing).astype(jnp.int32)
-        ij = jnp.clip(ij, 0, jnp.array(self.shape) - 1)
+        ij = _cell_of(points, self.origin, self.spacing, self.shape)
         return self.field[ij[..., 0], ij[..., 1]]
 
     def log_likelihood(self, positions, heading, ranges, sigma, outlier):
@@ -304,22 +321,16 @@ class RouteMap:
 
     def __init__(self, geometry, radius: float, spacing: float, tight_radius=None,
                  tight_cost: float = 1.0):
-        x0, x1, y0, y1 = geometry.bounds
         self.spacing = float(spacing)
-        self.origin = np.array([x0, y0], np.float32)
-        self.shape = (int(np.ceil((x1 - x0) / spacing)), int(np.ceil((y1 - y0) / spacing)))
-        xs = x0 + (np.arange(self.shape[0]) + 0.5) * spacing
-        ys = y0 + (np.arange(self.shape[1]) + 0.5) * spacing
-        grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
-        clearance = geometry.clearance(grid).reshape(self.shape)
+        self.origin, self.shape, centres = _cell_grid(geometry.bounds, spacing)
+        clearance = geometry.clearance(centres).reshape(self.shape)
         tight = radius if tight_radius is None else min(tight_radius, radius)
         self.free = clearance >= tight  # traversable
         self.factor = np.where(clearance >= radius, 1.0, tight_cost).astype(np.float32)
         self.sweeps = 2 * (self.shape[0] + self.shape[1])
 
     def cell(self, point):
-        ij = jnp.floor((point - self.origin) / self.spacing).astype(jnp.int32)
-        return jnp.clip(ij, 0, jnp.array(self.shape) - 1)
+        return _cell_of(point, self.origin, self.spacing, self.shape)
 
     def cost_to_go(self, goal: jax.Array) -> jax.Array:
         """(nx, ny) path length (m) from each cell to the goal (world (2,))."""
@@ -400,14 +411,8 @@ class MPCCBF:
         self.matcher = None
         if config.scan_matching:
             self.matcher = ScanMatcher(env)
-            n = int(round(config.scan_reach / config.scan_spacing))
-            g = config.scan_spacing * np.arange(-n, n + 1)
-            self.hypotheses = jnp.asarray(
-                np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2), jnp.float32)
-            k = int(round(config.scan_window / 0.1))
-            g = 0.1 * np.arange(-k, k + 1)
-            self.window = jnp.asarray(np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2),
-                                      jnp.float32)
+            self.hypotheses = _offsets(config.scan_spacing, config.scan_reach)  # the bias grid
+            self.window = _offsets(0.1, config.scan_window)  # the local refinement's
         self.route = (RouteMap(env.geometry, self.half_width + config.route_margin,
                                config.route_spacing, self.half_width - config.route_margin,
                                config.route_tight_cost) if config.route else None)

@@ -426,8 +426,8 @@ class Trainer:
             return real
         virtual = ts.virtual.sample(k_virt, self.n_virtual, ts.real, ts.iteration)
         if virtual.next_latent is not None:  # real samples bootstrap from their next image
-            real = real.replace(next_latent=jnp.zeros_like(virtual.next_latent[:1]).repeat(
-                self.n_real, 0))
+            real = real.replace(next_latent=jnp.zeros(
+                (self.n_real,) + virtual.next_latent.shape[1:], virtual.next_latent.dtype))
         return concat(real, virtual)
 
     def _update(self, ts: TrainState, rng):
