@@ -55,6 +55,7 @@ from flax import struct
 
 from eirm_jax.errors import invalid
 from envs.nav_env import state_indices
+from envs.noise import POSITION
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,6 +248,10 @@ class GoalSighter:
         top = jnp.max(jnp.where(mask, self.elevation, -jnp.pi)) + self.half_pixel
         distance = self.height_above_camera / jnp.tan(jnp.clip(top, 1e-2, 1.5))
         return count, bearing, distance
+
+
+MIN_BEAMS = 8
+"""Beams that must hit something for a scan to count as evidence (scan matching)."""
 
 
 def _cell_grid(bounds, spacing: float, margin: float = 0.0):
@@ -476,15 +481,13 @@ class MPCCBF:
             bias = jnp.where(ok, bias + (odometry - sighted - bias) / jnp.maximum(n, 1), bias)
         anchor = jnp.where(n > 0, odometry - bias, odometry)
         if self.matcher is not None:
-            from envs.noise import POSITION
-
             std = jnp.max(noise_model.std_high[POSITION])  # the declared per-step noise
             # the bias histogram: each hypothesis b puts the robot at odometry - b, up to the
             # per-step noise, which widens the beams' likelihood
             ll, beams = self.matcher.log_likelihood(
                 odometry - self.hypotheses, heading, ranges,
                 jnp.sqrt(c.scan_sigma ** 2 + std ** 2), c.scan_outlier)
-            log_belief = log_belief + jnp.where(beams >= 8, c.scan_beams * ll, 0.0)
+            log_belief = log_belief + jnp.where(beams >= MIN_BEAMS, c.scan_beams * ll, 0.0)
             if self.sighter is not None:  # a sighting measures the bias directly
                 var = std ** 2 + 0.3 ** 2
                 d2 = jnp.sum(jnp.square(self.hypotheses - (odometry - sighted)), -1)
@@ -513,8 +516,8 @@ class MPCCBF:
             prior = -0.5 * jnp.sum(jnp.square(self.window), -1) / 0.2 ** 2
             w = jax.nn.softmax(c.scan_beams * ll + prior)
             refined = w @ cand
-            position = jnp.where(beams >= 8, position + c.scan_gain * (refined - position),
-                                 position)
+            position = jnp.where(beams >= MIN_BEAMS,
+                                 position + c.scan_gain * (refined - position), position)
         if self.sighter is not None:
             gain = jnp.where(plan.sightings == 0, 1.0, c.sighting_gain)
             position = jnp.where(ok, position + gain * (sighted - position), position)
