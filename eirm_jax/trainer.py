@@ -335,7 +335,10 @@ class Trainer:
         """Synthetic transitions (eq. 18) branched from real states into the virtual buffer.
 
         The visual latent and the image pair stay those of the real source transition over the
-        short horizon; the model predicts the low-dimensional state, cost and termination.
+        short horizon; the model predicts the low-dimensional state, cost and termination. With
+        --model-latent it also predicts the next latent, which a synthetic sample's target reads
+        instead of the real next image (its input image stays the source's, exact at the default
+        horizon of 1).
 
         Two consequences are handled here. (1) A source whose real step ended the episode (a
         collision or a success) has for its next image the terminal frame, which no real
