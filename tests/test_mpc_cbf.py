@@ -244,8 +244,7 @@ def test_scan_matching_finds_the_odometry_bias_and_the_position():
             plans = correct(plans, states.obs["state"], None, states.obs["ranges"],
                             states.info["noise_model"])
             states = step(states, jnp.array([-1.0, 0.0]))  # zero speed: it stands still
-        p = jax.nn.softmax(jnp.where(jnp.isfinite(plans.log_belief), plans.log_belief, -jnp.inf))
-        mode = np.asarray(ctrl.hypotheses)[np.asarray(jnp.argmax(p, -1))]
+        mode = np.asarray(ctrl.hypotheses)[np.asarray(jnp.argmax(plans.log_belief, -1))]
         true = np.asarray(states.metrics["true_position"])
         bias_err = np.linalg.norm(mode - bias, axis=-1)
         pos_err = np.linalg.norm(np.asarray(plans.position) - true, axis=-1)
