@@ -61,7 +61,7 @@ METHODS = ("camera", "caster", "camera_culled", "culled_caster", "mjx.ray")
 
 
 def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
-          mjx_ray: bool, only=None) -> list[dict]:
+          mjx_ray: bool, only=None, profile_dir=None) -> list[dict]:
     """Rows of every method (or of `only`, one method name) for one scene, size and env count;
     "vs_camera" is set where the reference camera's row is among them."""
     from mujoco import mjx
@@ -119,8 +119,20 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
                          seconds=t, steps=steps, compile_s=compile_s,
                          geoms=int(cam.caster.num_geoms),
                          device=str(jax.devices()[0].device_kind)))
+        if profile_dir:
+            from experiments.profiling import profile
+
+            tag = f"{scene}_{height}x{width}_{n}_{name.replace('.', '_')}"
+            rows[-1]["profile"], _ = profile(fn, (p,), os.path.join(profile_dir, tag),
+                                             hlo_dir=_hlo_dir(profile_dir, only))
     _ratios(rows)
     return rows
+
+
+def _hlo_dir(profile_dir, method):
+    """One HLO dump per process (a method of --isolate-s, or the whole run): XLA reuses fusion
+    names across modules, and every method's program is a module named jit_run."""
+    return os.path.join(profile_dir, "hlo" if method is None else f"hlo_{method}")
 
 
 def _ratios(rows):
@@ -144,6 +156,8 @@ def _isolated(args, scene, size, n, limit_s) -> list[dict]:
         cmd = [sys.executable, os.path.abspath(__file__), "--scenes", scene, "--sizes", size,
                "--num-envs", str(n), "--steps", str(args.steps), "--repeats", str(args.repeats),
                "--mjx-ray-max-envs", str(args.mjx_ray_max_envs), "--only", method]
+        if args.profile:
+            cmd += ["--profile", args.profile]
         t0 = time.perf_counter()
         try:
             out = subprocess.run(cmd, capture_output=True, text=True, timeout=limit_s)
@@ -182,8 +196,15 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     ap.add_argument("--isolate-s", type=float, default=0.0,
                     help="run each method in its own process under this wall limit (s)")
+    ap.add_argument("--profile", default=None, metavar="DIR",
+                    help="also trace one timed call per method under DIR and print its top "
+                         "device ops with the source lines they were fused from")
     ap.add_argument("--only", default=None, choices=METHODS, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.profile and not args.isolate_s:  # before the first computation of this process
+        from experiments.profiling import dump_hlo
+
+        dump_hlo(_hlo_dir(args.profile, args.only))
     rows = []
     for scene in args.scenes.split(","):
         for size in args.sizes.split(","):
@@ -193,7 +214,7 @@ def main(argv=None):
                     rows.extend(_isolated(args, scene, size, n, args.isolate_s))
                 else:
                     for r in bench(scene, n, h, w, args.steps, args.repeats,
-                                   n <= args.mjx_ray_max_envs, args.only):
+                                   n <= args.mjx_ray_max_envs, args.only, args.profile):
                         rows.append(r)
                         print(json.dumps(r), flush=True)
                 if args.json:
@@ -213,6 +234,13 @@ def main(argv=None):
               f"{r['compile_s']:.1f} |")
     devices = [r["device"] for r in rows if "device" in r]
     print(f"device: {devices[0] if devices else str(jax.devices()[0].device_kind)}")
+    if not args.only:
+        from experiments.profiling import print_profile
+
+        for r in rows:
+            if "profile" in r:
+                print_profile(r["profile"], f"{r['scene']} {r['height']}x{r['width']} "
+                              f"{r['num_envs']} envs, {r['method']}, {r['steps']} frames/env")
 
 
 if __name__ == "__main__":

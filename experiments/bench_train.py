@@ -87,49 +87,13 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
     row["act_latency_ms"] = 1e3 * statistics.median(lat)
     row["ct_per_episode_s"] = 200 * statistics.median(lat)
     if profile_dir:
+        from experiments.profiling import profile
+
         tag = f"{algo}_{num_envs}envs_b{cfg.batch_size}_s{seeds}"
-        row["profile"], state = profile(chunk, state, os.path.join(profile_dir, tag))
+        row["profile"], (state, _) = profile(chunk, (state,), os.path.join(profile_dir, tag),
+                                             hlo_dir=os.path.join(profile_dir, "hlo"),
+                                             module="jit_chunk")
     return row
-
-
-def profile(chunk, state, logdir, top=15):
-    """One chunk under the XLA profiler; returns the `top` device ops by total time.
-
-    The trace is written with a Perfetto JSON beside it (jax.profiler's create_perfetto_trace),
-    which plain Python reads: no profiler plugin is needed on the machine. On a GPU the ops are
-    those of the device's streams; on a CPU, the host threads' XLA ops."""
-    import glob
-    import gzip
-
-    jax.profiler.start_trace(logdir, create_perfetto_trace=True)
-    state, _ = chunk(state)
-    jax.block_until_ready(state)
-    jax.profiler.stop_trace()
-    files = sorted(glob.glob(os.path.join(logdir, "**", "perfetto_trace.json.gz"), recursive=True),
-                   key=os.path.getmtime)
-    if not files:
-        raise FileNotFoundError(f"the profiler wrote no perfetto_trace.json.gz under {logdir}")
-    with gzip.open(files[-1], "rt") as f:
-        trace = json.load(f)
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    names = {e["pid"]: e.get("args", {}).get("name", "") for e in events
-             if e.get("ph") == "M" and e.get("name") == "process_name"}
-    device = {pid for pid, n in names.items() if "gpu" in n.lower() or "/device:" in n.lower()}
-    spans = [e for e in events if e.get("ph") == "X" and "dur" in e]
-    if device:
-        spans = [e for e in spans if e["pid"] in device]
-    else:  # the CPU: XLA's ops run on host threads beside Python's and the runtime's own spans
-        spans = [e for e in spans if not e["name"].startswith(("$", "ThunkExecutor", "Pjit"))]
-    total, count = {}, {}
-    for e in spans:
-        total[e["name"]] = total.get(e["name"], 0.0) + float(e["dur"])
-        count[e["name"]] = count.get(e["name"], 0) + 1
-    busy = sum(total.values())
-    ranked = sorted(total, key=total.get, reverse=True)[:top]
-    return dict(trace=files[-1], device_streams=sorted(names[p] for p in device),
-                busy_ms=busy / 1e3, ops=len(total), launches=len(spans),
-                top=[dict(name=n, total_ms=total[n] / 1e3, calls=count[n],
-                          share=total[n] / busy if busy else 0.0) for n in ranked]), state
 
 
 def sharding_overhead(algo, num_envs, iterations, chunks, height, width, scene):
@@ -185,6 +149,10 @@ def main(argv=None):
     p.add_argument("--sharding-check", action="store_true",
                    help="only compare --devices 1 against the unsharded path (first algo/envs)")
     args = p.parse_args(argv)
+    if args.profile:  # before the first computation of this process
+        from experiments.profiling import dump_hlo
+
+        dump_hlo(os.path.join(args.profile, "hlo"))
     if args.sharding_check:
         row = sharding_overhead(args.algos.split(",")[0], int(args.num_envs.split(",")[0]),
                                 args.iterations, args.chunks, args.height, args.width, args.scene)
@@ -219,17 +187,13 @@ def main(argv=None):
               f"{r['gradient_samples_per_s']:,.0f} | "
               f"{r['compile_chunk_s']:.0f} | {r['act_latency_ms']:.2f} ms |")
     print(f"device: {rows[0]['device']}")
+    from experiments.profiling import print_profile
+
     for r in rows:
         if "profile" in r:
-            pr = r["profile"]
-            print(f"\n{r['algo']} {r['num_envs']} envs, batch {r['batch_size']}, {r['seeds']} "
-                  f"seed(s): one chunk busy {pr['busy_ms']:.1f} ms on the device over "
-                  f"{pr['launches']} launches of {pr['ops']} ops (chunk wall "
-                  f"{1e3 * r['chunk_seconds']:.1f} ms)")
-            print("| op | total (ms) | calls | share |\n|---|---|---|---|")
-            for o in pr["top"]:
-                print(f"| {o['name'][:60]} | {o['total_ms']:.2f} | {o['calls']} | "
-                      f"{o['share']:.1%} |")
+            print_profile(r["profile"], f"{r['algo']} {r['num_envs']} envs, batch "
+                          f"{r['batch_size']}, {r['seeds']} seed(s), one chunk (wall "
+                          f"{1e3 * r['chunk_seconds']:.1f} ms)")
 
 
 if __name__ == "__main__":
