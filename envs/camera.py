@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs.raycast import GEOM_PLANE, CulledCaster, Hit, RayCaster
+from envs.raycast import GEOM_PLANE, CulledCaster, RayCaster
 
 BACKGROUND = np.array([196.0, 204.0, 214.0], np.float32)  # ceiling / beyond the walls
 FLOOR_TILE = 0.5  # metres; a chequered floor gives vision a sense of motion and distance
@@ -72,24 +72,32 @@ class FisheyeCamera:
     def render(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array
                ) -> jax.Array:
         """One frame (H, W, 3) float32 from a camera at `position` (3,) heading `yaw`."""
-        dirs = rotate_yaw(jnp.asarray(self.directions), yaw)
         if self.culled is not None:  # the camera sits at its mount height: culling holds
-            t, g = self.culled.distance(xpos, xmat, position, yaw)
-            points = position + jnp.where(jnp.isfinite(t), t, 0.0)[:, None] * dirs
-            hit = Hit(distance=t, geom=g, normal=self.caster.normal(xpos, xmat, points, g))
-        else:
-            hit = self.caster.cast(xpos, xmat, position, dirs)
-        found = jnp.isfinite(hit.distance)
-        t = jnp.where(found, hit.distance, 0.0)
+            # shaded in the caster's cell-major ray order; only the final colours are permuted
+            # back to pixels (one gather, instead of one per quantity the shading reads)
+            c = self.culled
+            t, g, _ = c.distance_with_overflow(xpos, xmat, position, yaw, pixel_order=False)
+            dirs = rotate_yaw(jnp.asarray(c.cell_dirs.reshape(-1, 3)), yaw)
+            rgb = self._shade(xpos, xmat, position, dirs, t, g)
+            return rgb[jnp.asarray(c.inverse)].reshape(self.height, self.width, 3)
+        dirs = rotate_yaw(jnp.asarray(self.directions), yaw)
+        t, g = self.caster.distance(xpos, xmat, position, dirs)
+        return self._shade(xpos, xmat, position, dirs, t, g).reshape(self.height, self.width, 3)
+
+    def _shade(self, xpos, xmat, position, dirs, distance, geom) -> jax.Array:
+        """(R, 3) colours of R rays `dirs` (world frame) from `position` that hit `geom` at
+        `distance` (inf / -1: nothing)."""
+        found = jnp.isfinite(distance)
+        t = jnp.where(found, distance, 0.0)
         point = position + t[:, None] * dirs
-        g = jnp.maximum(hit.geom, 0)
+        normal = self.caster.normal(xpos, xmat, point, geom)
+        g = jnp.maximum(geom, 0)
         colour = jnp.asarray(self.colours)[g]
         # chequered floor: alternate tiles 15 % lighter / darker
         tile = (jnp.floor(point[:, 0] / FLOOR_TILE) + jnp.floor(point[:, 1] / FLOOR_TILE)) % 2
         on_floor = jnp.asarray(self.is_plane)[g]
         colour = colour * jnp.where(on_floor, 0.85 + 0.3 * tile, 1.0)[:, None]
         # headlight shading (faces turned away are darker) and distance falloff
-        facing = jnp.abs(jnp.sum(hit.normal * dirs, axis=-1))
+        facing = jnp.abs(jnp.sum(normal * dirs, axis=-1))
         light = (0.35 + 0.65 * facing) / (1.0 + (t / 8.0) ** 2)
-        rgb = jnp.where(found[:, None], colour * light[:, None], jnp.asarray(BACKGROUND))
-        return rgb.reshape(self.height, self.width, 3)
+        return jnp.where(found[:, None], colour * light[:, None], jnp.asarray(BACKGROUND))

@@ -382,7 +382,10 @@ class CulledCaster:
         t, g, _ = self.distance_with_overflow(xpos, xmat, origin, yaw)
         return t, g
 
-    def distance_with_overflow(self, xpos, xmat, origin, yaw):
+    def distance_with_overflow(self, xpos, xmat, origin, yaw, pixel_order: bool = True):
+        """(distance, geom id, overflow count). `pixel_order=False` leaves the rays in the
+        caster's cell-major order (`perm[i]` is slot i's pixel; `cell_dirs` their camera-frame
+        directions), for a caller that permutes only its final result."""
         origin = jnp.asarray(origin, jnp.float32)
         xpos = jnp.asarray(xpos, jnp.float32)
         xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 3, 3))
@@ -415,5 +418,7 @@ class CulledCaster:
             closer = t_rest < flat_t
             flat_t = jnp.where(closer, t_rest, flat_t)
             flat_id = jnp.where(closer, id_rest, flat_id)
+        if not pixel_order:
+            return flat_t, flat_id, overflow
         inv = jnp.asarray(self.inverse)
         return flat_t[inv], flat_id[inv], overflow

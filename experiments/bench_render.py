@@ -9,7 +9,9 @@ each frame from a new heading (so XLA cannot hoist the work), from random free p
 scene; "camera" is `FisheyeCamera.render` on the reference path (`RayCaster`, every ray against
 every geom, plus colour and shading), "caster" its distances alone (`RayCaster.distance`),
 "camera_culled" the default camera (`envs.raycast.CulledCaster`: per-frame culling of the
-upright boxes), "culled_caster" its distances alone, "mjx.ray" `mjx.ray`
+upright boxes; shaded in the caster's cell order, the colours permuted to pixels),
+"camera_culled_pixel" the same with the distances permuted to pixels before shading (session 5's
+camera), "culled_caster" its distances alone, "mjx.ray" `mjx.ray`
 vmapped over the same rays and envs against the whole model with the robot's body excluded (MJX
 cannot restrict a ray to a geom subset; it tests the robot-free geoms plus the robot's, which
 are excluded). mjx.ray materialises rays x geoms per env, so it runs only up to
@@ -57,7 +59,7 @@ def poses(env, n: int, seed: int = 0):
     return jnp.asarray(np.column_stack([pts, rng.uniform(-np.pi, np.pi, n)]), jnp.float32)
 
 
-METHODS = ("camera", "caster", "camera_culled", "culled_caster", "mjx.ray")
+METHODS = ("camera", "caster", "camera_culled", "camera_culled_pixel", "culled_caster", "mjx.ray")
 
 
 def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
@@ -91,6 +93,9 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
     }
     if culled.culled is not None:  # images of at least CulledCaster.MIN_RAYS pixels
         methods["camera_culled"] = lambda pos, yaw: culled.render(xpos, xmat, pos, yaw)
+        # session 5's culled camera: distances permuted to pixel order, then shaded
+        methods["camera_culled_pixel"] = lambda pos, yaw: culled._shade(
+            xpos, xmat, pos, rotate_yaw(dirs0, yaw), *culled.culled.distance(xpos, xmat, pos, yaw))
         methods["culled_caster"] = lambda pos, yaw: jnp.where(jnp.isfinite(
             d := culled.culled.distance(xpos, xmat, pos, yaw)[0]), d, 0.0)
     if mjx_ray:
@@ -151,7 +156,7 @@ def _isolated(args, scene, size, n, limit_s) -> list[dict]:
     for method in METHODS:
         if method == "mjx.ray" and n > args.mjx_ray_max_envs:
             continue
-        if method in ("camera_culled", "culled_caster") and h * w < _min_culled_rays():
+        if method.startswith(("camera_culled", "culled_caster")) and h * w < _min_culled_rays():
             continue
         cmd = [sys.executable, os.path.abspath(__file__), "--scenes", scene, "--sizes", size,
                "--num-envs", str(n), "--steps", str(args.steps), "--repeats", str(args.repeats),

@@ -122,3 +122,18 @@ def test_culled_camera_matches_mj_ray(scene):
     same = ours_id == ref_id
     np.testing.assert_allclose(ours_t[same & np.isfinite(ref_t)], ref_t[same & np.isfinite(ref_t)],
                                atol=1e-3)
+    # the rendered frames (the culled camera shades in its cell order and permutes the colours
+    # back to pixels) against the reference camera's, pixel by pixel
+    from envs.camera import FisheyeCamera
+
+    reference = FisheyeCamera(model, cam.caster.geom_ids, cam.height, cam.width, cam.fov_deg)
+    assert reference.culled is None
+
+    def frames(camera):
+        return np.asarray(jax.jit(jax.vmap(lambda o, y: camera.render(xpos, xmat, o, y)))(
+            origins[:4], yaw[:4]))
+
+    ours, theirs = frames(cam), frames(reference)
+    assert ours.shape == theirs.shape == (4, cam.height, cam.width, 3)
+    close = np.all(np.abs(ours - theirs) <= 0.5, axis=-1)
+    assert np.mean(close) >= 0.995, np.mean(close)
