@@ -5,7 +5,7 @@
 #
 #     bash experiments/gpu_calls.sh canteen      # issue 9: canteen, eirm, 3 seeds, + a GIF
 #     bash experiments/gpu_calls.sh multiscene   # issue 11: office+canteen, then maze zero-shot
-#     bash experiments/gpu_calls.sh mbpo         # issue 9: mbpo, 3 seeds, +- --model-latent
+#     bash experiments/gpu_calls.sh mbpo         # issue 9: mbpo, 3 seeds, two real/virtual mixes
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
@@ -49,13 +49,14 @@ multiscene)
     "--scene office,canteen --eval-episodes 50 --time-limit-s 400"
   ;;
 mbpo)
-  # mbpo as built and with the next-latent model (NOTES.md item 13), 3 seeds each, sharing the
-  # card (each process at 45 % of its memory)
+  # mbpo at MBPO's mix (half of each batch synthetic) and at the mix the CPU preset measured
+  # best (session 6: --real-ratio 0.9 learns, 0.5 does not), 3 seeds each, sharing the card
+  # (each process at 45 % of its memory)
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 python experiments/concurrent_runs.py --out /tmp/w/runs \
     --pack "$OUT/runs.tar.gz" --deadline-s 500 --maze-episodes 0 \
     --common "--scene office --seeds 0,1,2 --eval-episodes 100 --no-checkpoint-buffers
-              --checkpoint-every 100000 --total-steps 100000 --time-limit-s 360" \
-    --job "mbpo::--algo mbpo" --job "mbpo_latent::--algo mbpo --model-latent" \
+              --checkpoint-every 100000 --total-steps 100000 --time-limit-s ${TRAIN_S:-360}" \
+    --job "mbpo_rr05::--algo mbpo --real-ratio 0.5" --job "mbpo_rr${RR:-09}::--algo mbpo --real-ratio 0.${RR:-9}" \
     > "$OUT/log.txt" 2>&1
   ;;
 camera)

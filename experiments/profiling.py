@@ -156,14 +156,15 @@ def profile(fn, args, logdir: str, top: int = 15, hlo_dir: str | None = None,
     if module is None and getattr(fn, "__name__", None):
         module = f"jit_{fn.__name__}"
     sources = fusion_sources(hlo_dir, module=module) if hlo_dir else {}
+    by_kernel = {k.replace(".", "_"): v for k, v in sources.items()}
     rows = []
     for n in ranked:
         row = dict(name=n, total_ms=total[n] / 1e3, calls=count[n],
                    share=total[n] / busy if busy else 0.0)
         if sources:
-            # a kernel may carry a suffix XLA adds to the fusion's name
-            key = n if n in sources else next((k for k in sources if n.startswith(k)), None)
-            row["source"] = sources.get(key, [])
+            # a GPU kernel is named after its fusion with "." written "_" (the HLO text's
+            # `loop_multiply_fusion.3` runs as `loop_multiply_fusion_3`)
+            row["source"] = sources.get(n, by_kernel.get(n, []))
         rows.append(row)
     return dict(trace=files[-1], device_streams=sorted(names[p] for p in device),
                 busy_ms=busy / 1e3, ops=len(total), launches=len(spans), top=rows), out
