@@ -7,14 +7,15 @@ package decodes an algorithm's name. Read it beside the paper:
 |-------------|------------------|-------------|-------------------------|------------------------|--------|------------|
 | sac         | SAC              | no          | -                       | none                   | no     | 1.0        |
 | sac_lag     | SAC-Lag          | no          | -                       | env cost c             | no     | 1.0        |
-| mbpo        | MBPO (w/o EIRM)  | yes         | -                       | none                   | no     | 0.5        |
+| mbpo        | MBPO (w/o EIRM)  | yes         | -                       | none                   | no     | 0.9        |
 | smbpo       | SMBPO            | yes         | epistemic               | PL risk + c (eq. 25)   | opt.   | 1.0        |
 | eirm        | EIRM-RL          | yes         | bias, noise, epistemic  | EIRM (eq. 25)          | yes    | 1.0        |
 | eirm_wo_nu  | EIRM-RL w/o NU   | yes         | bias, epistemic         | EIRM (eq. 25)          | yes    | 1.0        |
 | eirm_wo_eu  | EIRM-RL w/o EU   | yes         | bias, noise             | EIRM (eq. 25)          | yes    | 1.0        |
 
-"real share" is the default share of real transitions in an actor-critic batch (MBPO's mix for
-mbpo; NOTES.md item 13 for the others). MPC-CBF, the paper's non-learning baseline, is not a
+"real share" is the default share of real transitions in an actor-critic batch (NOTES.md item
+13: mbpo keeps a tenth of each batch synthetic, the mix that learned best of those measured; the
+others train on real transitions only). MPC-CBF, the paper's non-learning baseline, is not a
 training algorithm and is not built yet.
 """
 
@@ -69,7 +70,7 @@ def _a(name, paper_name, world_model, terms, constraint, shield, real_ratio):
 ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
     _a("sac", "SAC", False, (), "none", "no", 1.0),
     _a("sac_lag", "SAC-Lag", False, (), "env_cost", "no", 1.0),
-    _a("mbpo", "MBPO (w/o EIRM)", True, (), "none", "no", 0.5),
+    _a("mbpo", "MBPO (w/o EIRM)", True, (), "none", "no", 0.9),
     _a("smbpo", "SMBPO", True, ("epistemic",), "risk", "opt", 1.0),
     _a("eirm", "EIRM-RL", True, ("bias", "noise", "epistemic"), "risk", "yes", 1.0),
     _a("eirm_wo_nu", "EIRM-RL w/o NU", True, ("bias", "epistemic"), "risk", "yes", 1.0),

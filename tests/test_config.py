@@ -15,7 +15,7 @@ def test_resolved_defaults():
         assert cpu.encoder_dtype == "float32" and gpu.encoder_dtype == "bfloat16"
         assert any("CPU preset" in n for n in notes)
         # only mbpo trains its actor-critic on model rollouts by default
-        assert gpu.real_ratio == (0.5 if algo == "mbpo" else 1.0)
+        assert gpu.real_ratio == (0.9 if algo == "mbpo" else 1.0)
     # what the user sets is kept
     c, _ = resolve(TrainConfig(algo="eirm", real_ratio=0.5, encoder_dtype="float32"), "gpu")
     assert (c.real_ratio, c.encoder_dtype) == (0.5, "float32")
@@ -79,7 +79,7 @@ def test_algorithm_table_rows():
             eirm.constraint, eirm.shield_default) == (True, True, True, True, "risk", True)
     assert not algorithm("eirm_wo_nu").noise_term and not algorithm("eirm_wo_eu").epistemic_term
     assert algorithm("sac_lag").constraint == "env_cost" and not algorithm("sac").constrained
-    assert algorithm("mbpo").real_ratio == 0.5 and not algorithm("mbpo").constrained
+    assert algorithm("mbpo").real_ratio == 0.9 and not algorithm("mbpo").constrained
     smbpo = algorithm("smbpo")
     assert smbpo.epistemic_term and not (smbpo.bias_term or smbpo.noise_term)
     assert smbpo.shield_allowed and not smbpo.shield_default
