@@ -164,7 +164,8 @@ def random_shift(rng, images: jax.Array, pad: int) -> jax.Array:
         return images
     b, f, h, w, c = images.shape
     padded = jnp.pad(images, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
-    offset = jax.random.randint(rng, (b, 2), 0, 2 * pad + 1)
+    # materialised, so that the crop does not recompute the random bits per pixel
+    offset = jax.lax.optimization_barrier(jax.random.randint(rng, (b, 2), 0, 2 * pad + 1))
     crop = lambda img, o: jax.lax.dynamic_slice(img, (0, o[0], o[1], 0), (f, h, w, c))  # noqa: E731
     return jax.vmap(crop)(padded, offset)
 

@@ -179,6 +179,10 @@ class RealBuffer:
         row = (self.cursor - 1 - age) % self.rows
         env = jax.random.randint(k_env, shape, 0, self.frames.shape[1] // groups)
         mask = jnp.where(top >= min_age, 1.0, 0.0) * jnp.ones(shape)
+        # materialise the indices: otherwise XLA fuses the random-bit generator into the frame
+        # gather that reads them and recomputes it for every pixel (on an H100 that fusion, with
+        # the random shift's, was 21 % of an update; BENCHMARKS.md, session 6)
+        row, env = jax.lax.optimization_barrier((row, env))
         return row, env, mask
 
     def sample(self, rng, size: int, groups: int, n_step: int = 1, gamma: float = 1.0,
