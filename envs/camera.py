@@ -72,16 +72,11 @@ class FisheyeCamera:
     def render(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array
                ) -> jax.Array:
         """One frame (H, W, 3) float32 from a camera at `position` (3,) heading `yaw`."""
-        if self.culled is not None:  # the camera sits at its mount height: culling holds
-            # shaded in the caster's cell-major ray order; only the final colours are permuted
-            # back to pixels (one gather, instead of one per quantity the shading reads)
-            c = self.culled
-            t, g, _ = c.distance_with_overflow(xpos, xmat, position, yaw, pixel_order=False)
-            dirs = rotate_yaw(jnp.asarray(c.cell_dirs.reshape(-1, 3)), yaw)
-            rgb = self._shade(xpos, xmat, position, dirs, t, g)
-            return rgb[jnp.asarray(c.inverse)].reshape(self.height, self.width, 3)
         dirs = rotate_yaw(jnp.asarray(self.directions), yaw)
-        t, g = self.caster.distance(xpos, xmat, position, dirs)
+        if self.culled is not None:  # the camera sits at its mount height: culling holds
+            t, g = self.culled.distance(xpos, xmat, position, yaw)
+        else:
+            t, g = self.caster.distance(xpos, xmat, position, dirs)
         return self._shade(xpos, xmat, position, dirs, t, g).reshape(self.height, self.width, 3)
 
     def _shade(self, xpos, xmat, position, dirs, distance, geom) -> jax.Array:

@@ -150,6 +150,26 @@ def _min_with_index(t, ids):
     return jax.lax.reduce((t, idx), (INF, jnp.int32(-1)), pick, (len(shape) - 1,))
 
 
+SELECTIONS = ("top_k", "min_passes")
+"""How `CulledCaster` picks each cell's nearest candidates: `lax.top_k` (the default; on a GPU it
+lowers to a sort, which was 39 % of the culled caster's device time on an H100 in session 6), or
+k passes of a min reduction (`_k_smallest`; 7 % slower on the CPU, not yet timed on a GPU)."""
+
+
+def _k_smallest(key, k: int):
+    """The k smallest entries of each row of `key` (..., N), ascending, and their column indices
+    (clamped to 0 where fewer than k are finite; the value is then inf): k passes of one min
+    reduction each, masking the column each pass took."""
+    cols = jnp.arange(key.shape[-1], dtype=jnp.int32)
+    values, indices = [], []
+    for _ in range(k):
+        v, i = _min_with_index(key, cols)
+        values.append(v)
+        indices.append(jnp.maximum(i, 0))
+        key = jnp.where(cols == i[..., None], INF, key)
+    return jnp.stack(values, -1), jnp.stack(indices, -1)
+
+
 def _upright_geoms(model: mujoco.MjModel, geom_ids: np.ndarray) -> np.ndarray:
     """Which geoms can never tilt: on static or mocap bodies and rotated about z only (their
     local z axis is world z). The env moves mocap bodies only in position."""
@@ -293,7 +313,11 @@ class CulledCaster:
 
     def __init__(self, model: mujoco.MjModel, geom_ids, dirs: np.ndarray, origin_z: float,
                  rays_per_cell: int = 32, elevation_bands: int = 8, candidates: int = 8,
-                 max_radius: float = 1.5):
+                 max_radius: float = 1.5, selection: str = "top_k"):
+        if selection not in SELECTIONS:
+            raise ValueError(f"selection={selection!r} is invalid; allowed: "
+                             f"{', '.join(SELECTIONS)}")
+        self.selection = selection
         geom_ids = np.asarray(sorted(set(int(g) for g in geom_ids)), np.int32)
         self.full = RayCaster(model, geom_ids)  # normals, and the reference
         upright = _upright_geoms(model, geom_ids)
@@ -372,9 +396,13 @@ class CulledCaster:
         hit = ((gap <= width[None, :] + jnp.asarray(self.cell_half)[:, None] + 1e-4)
                & (near[None, :] <= jnp.asarray(self.cell_reach)[:, None]))
         key = jnp.where(hit, near[None, :], INF)
-        neg, idx = jax.lax.top_k(-key, self.candidates)
+        if self.selection == "top_k":
+            neg, idx = jax.lax.top_k(-key, self.candidates)
+            nearest = -neg
+        else:
+            nearest, idx = _k_smallest(key, self.candidates)
         overflow = jnp.sum(jnp.sum(hit, axis=1) > self.candidates)
-        return idx, jnp.isfinite(neg), overflow
+        return idx, jnp.isfinite(nearest), overflow
 
     def distance(self, xpos, xmat, origin, yaw) -> tuple[jax.Array, jax.Array]:
         """Nearest hit of each camera ray (pixel order) from a camera at `origin` heading
@@ -382,10 +410,8 @@ class CulledCaster:
         t, g, _ = self.distance_with_overflow(xpos, xmat, origin, yaw)
         return t, g
 
-    def distance_with_overflow(self, xpos, xmat, origin, yaw, pixel_order: bool = True):
-        """(distance, geom id, overflow count). `pixel_order=False` leaves the rays in the
-        caster's cell-major order (`perm[i]` is slot i's pixel; `cell_dirs` their camera-frame
-        directions), for a caller that permutes only its final result."""
+    def distance_with_overflow(self, xpos, xmat, origin, yaw):
+        """(distance (R,), geom id (R,), overflow count) in pixel order."""
         origin = jnp.asarray(origin, jnp.float32)
         xpos = jnp.asarray(xpos, jnp.float32)
         xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 3, 3))
@@ -418,7 +444,5 @@ class CulledCaster:
             closer = t_rest < flat_t
             flat_t = jnp.where(closer, t_rest, flat_t)
             flat_id = jnp.where(closer, id_rest, flat_id)
-        if not pixel_order:
-            return flat_t, flat_id, overflow
         inv = jnp.asarray(self.inverse)
         return flat_t[inv], flat_id[inv], overflow

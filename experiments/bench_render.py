@@ -5,22 +5,23 @@ its ray caster's distances alone and with `vmap(mjx.ray)` over the same rays, pr
         --sizes 128x160,64x80 [--steps 5] [--mjx-ray-max-envs 1024] [--json out.json]
 
 Per (scene, size, envs): `frames` runs `--steps` frames per env inside one jitted fori_loop,
-each frame from a new heading (so XLA cannot hoist the work), from random free poses of the
-scene; "camera" is `FisheyeCamera.render` on the reference path (`RayCaster`, every ray against
-every geom, plus colour and shading), "caster" its distances alone (`RayCaster.distance`),
+each frame from a new heading (so XLA cannot hoist the work) and written out (uint8 images,
+float32 distances), from random free poses of the scene; "camera" is `FisheyeCamera.render` on
+the reference path (`RayCaster`, every ray against every geom, plus colour and shading), "caster" its distances alone (`RayCaster.distance`),
 "camera_culled" the default camera (`envs.raycast.CulledCaster`: per-frame culling of the
-upright boxes; shaded in the caster's cell order, the colours permuted to pixels),
-"camera_culled_pixel" the same with the distances permuted to pixels before shading (session 5's
-camera), "culled_caster" its distances alone, "mjx.ray" `mjx.ray`
+upright boxes), "culled_caster" its distances alone, "culled_caster_min_passes" the same with
+each cell's candidates chosen by k min passes instead of `lax.top_k`, "mjx.ray" `mjx.ray`
 vmapped over the same rays and envs against the whole model with the robot's body excluded (MJX
 cannot restrict a ray to a geom subset; it tests the robot-free geoms plus the robot's, which
 are excluded). mjx.ray materialises rays x geoms per env, so it runs only up to
 --mjx-ray-max-envs. Median of --repeats timed calls after a warm-up.
 
 `--isolate-s T` runs each (scene, size, envs, method) in its own process with a wall limit of
-T seconds, so a method whose compile stalls (as on one H100 at 4,096 envs in session 5: XLA's
+T seconds, so a method whose compile stalls (as on one H100 at 4,096 envs in sessions 5-6: XLA's
 "Very slow compile" of a reduce fusion) is reported as timed out without taking the others'
-rows with it.
+rows with it. The stalled one was the reference caster's distances alone ("caster") at 1,024
+and 4,096 envs, in XLA's GPU autotuner: with `XLA_FLAGS=--xla_gpu_autotune_level=0` it compiles
+in 1.5 s (session 6).
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ def poses(env, n: int, seed: int = 0):
     return jnp.asarray(np.column_stack([pts, rng.uniform(-np.pi, np.pi, n)]), jnp.float32)
 
 
-METHODS = ("camera", "caster", "camera_culled", "camera_culled_pixel", "culled_caster", "mjx.ray")
+METHODS = ("camera", "caster", "camera_culled", "culled_caster", "culled_caster_min_passes",
+           "mjx.ray")
 
 
 def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
@@ -76,13 +78,25 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
     p = poses(env, n)
 
     def over_frames(frame):
+        # every frame is written out, as the env writes its observation (a camera frame as
+        # uint8, distances as float32) into a buffer the loop carries: a sum over each frame
+        # instead lets XLA fuse the whole camera into the sum's reduction kernels, which it
+        # split in two or three, each recomputing the shading (session 6's H100 profile)
+        def materialise(x):
+            return jnp.clip(x, 0, 255).astype(jnp.uint8) if x.ndim == 4 else x
+
         def run(p):
-            def body(i, acc):
+            def views(i):
                 yaw = p[:, 2] + 0.01 * i  # a new view every frame
                 pos = jax.vmap(lambda x, y, w: mount_position(x, y, w, off))(p[:, 0], p[:, 1],
                                                                              yaw)
-                return acc + jax.vmap(frame)(pos, yaw).sum()
-            return jax.lax.fori_loop(0, steps, body, 0.0)
+                return pos, yaw
+
+            def body(i, acc):
+                return jnp.maximum(acc, materialise(jax.vmap(frame)(*views(i))))
+            shape = jax.eval_shape(lambda: materialise(jax.vmap(frame)(*views(0))))
+            last = jax.lax.fori_loop(0, steps, body, jnp.zeros(shape.shape, shape.dtype))
+            return jnp.sum(last.astype(jnp.float32))
         return jax.jit(run)
 
     dirs0 = jnp.asarray(cam.directions)
@@ -93,11 +107,14 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
     }
     if culled.culled is not None:  # images of at least CulledCaster.MIN_RAYS pixels
         methods["camera_culled"] = lambda pos, yaw: culled.render(xpos, xmat, pos, yaw)
-        # session 5's culled camera: distances permuted to pixel order, then shaded
-        methods["camera_culled_pixel"] = lambda pos, yaw: culled._shade(
-            xpos, xmat, pos, rotate_yaw(dirs0, yaw), *culled.culled.distance(xpos, xmat, pos, yaw))
         methods["culled_caster"] = lambda pos, yaw: jnp.where(jnp.isfinite(
             d := culled.culled.distance(xpos, xmat, pos, yaw)[0]), d, 0.0)
+        from envs.raycast import CulledCaster
+
+        passes = CulledCaster(env.mj_model, cam.caster.geom_ids, cam.directions,
+                              float(off[2]), selection="min_passes")
+        methods["culled_caster_min_passes"] = lambda pos, yaw: jnp.where(jnp.isfinite(
+            d := passes.distance(xpos, xmat, pos, yaw)[0]), d, 0.0)
     if mjx_ray:
         robot = int(env.geometry.robot_body)
 

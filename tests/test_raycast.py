@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs.raycast import RayCaster
+from envs.raycast import CulledCaster, RayCaster
 
 
 @pytest.mark.parametrize("scene", envs.registered())
@@ -137,3 +137,27 @@ def test_culled_camera_matches_mj_ray(scene):
     assert ours.shape == theirs.shape == (4, cam.height, cam.width, 3)
     close = np.all(np.abs(ours - theirs) <= 0.5, axis=-1)
     assert np.mean(close) >= 0.995, np.mean(close)
+
+
+def test_k_smallest_matches_a_sort_and_the_selection_is_checked():
+    """`_k_smallest` (CulledCaster's selection="min_passes") against NumPy's sort: the k smallest
+    of each row ascending, their columns, and inf (column 0) where a row has fewer finite."""
+    from envs.raycast import INF, _k_smallest
+
+    rng = np.random.default_rng(3)
+    key = rng.uniform(0, 10, (7, 40)).astype(np.float32)
+    key[rng.uniform(size=key.shape) < 0.5] = np.inf
+    key[0, :] = np.inf  # nothing
+    key[1, 3:] = np.inf  # three finite
+    values, idx = map(np.asarray, jax.jit(lambda k: _k_smallest(k, 5))(jnp.asarray(key)))
+    want = np.sort(key, axis=1)[:, :5]
+    np.testing.assert_array_equal(values, want)
+    finite = np.isfinite(want)
+    np.testing.assert_array_equal(np.take_along_axis(key, idx, 1)[finite], want[finite])
+    assert np.all(idx[~finite] == 0) and np.isinf(INF)
+    assert len(set(idx[2][finite[2]])) == finite[2].sum()  # each column taken once
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="box" size="0.1 0.1 0.1"/></worldbody></mujoco>')
+    with pytest.raises(ValueError, match="selection='sort' is invalid; allowed: top_k, min_passes"):
+        CulledCaster(model, [0], np.asarray([[1.0, 0.0, 0.0]], np.float32), 0.3,
+                     selection="sort")
