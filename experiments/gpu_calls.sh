@@ -60,29 +60,18 @@ mbpo)
     > "$OUT/log.txt" 2>&1
   ;;
 camera)
-  # each method in its own process under a time limit: at 4,096 envs on one H100 (session 5) a
-  # compile stalled for over 200 s ("[Compiling module input_reduce_fusion.1 for GPU] Very slow
-  # compile") and took every row with it (on the CPU the same programs compile in about 1 s at
-  # 256 and at 4,096 envs). Then the culled camera at 4,096 envs again with GPU autotuning off
-  # (a module named after one fusion is what the autotuner compiles), and once more under an
-  # HLO dump whose module list and the stalled module's text come back in dump.tar.gz
+  # each method in its own process under a time limit, with its profile (top kernels named back
+  # to source lines): the cameras at 1,024 and 4,096 envs, every frame written out as the env
+  # does; the brute-force caster's distances alone stall in XLA's GPU autotuner (session 6), so
+  # its row is taken with autotuning off
   {
-    echo "== bench_render 1024"; timeout 200 python experiments/bench_render.py --scenes office \
-      --num-envs 1024 --sizes 128x160 --isolate-s 35 --mjx-ray-max-envs 1024 \
-      --json "$OUT/bench_render_1024.json"
-    echo "== bench_render 4096"; timeout 130 python experiments/bench_render.py --scenes office \
-      --num-envs 4096 --sizes 128x160 --isolate-s 40 --mjx-ray-max-envs 0 \
-      --json "$OUT/bench_render_4096.json"
-    echo "== bench_render 4096, --xla_gpu_autotune_level=0"
-    XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 130 python experiments/bench_render.py \
-      --scenes office --num-envs 4096 --sizes 128x160 --isolate-s 40 --mjx-ray-max-envs 0 \
-      --json "$OUT/bench_render_noautotune.json"
-    echo "== the culled caster at 4096 under an HLO dump (60 s)"
-    XLA_FLAGS="--xla_dump_to=/tmp/dump --xla_dump_hlo_as_text" timeout 60 python \
-      experiments/bench_render.py --scenes office --num-envs 4096 --sizes 128x160 \
-      --mjx-ray-max-envs 0 --only culled_caster
-    ls -la /tmp/dump | head -100
-    (cd /tmp && tar czf "$OUT/dump.tar.gz" --exclude='*.ll' --exclude='*.ptx' dump)
+    echo "== bench_render 1024, 4096"; timeout 330 python experiments/bench_render.py \
+      --scenes office --num-envs 1024,4096 --sizes 128x160 --isolate-s 45 --mjx-ray-max-envs 1024 \
+      --profile /tmp/prof --json "$OUT/bench_render.json"
+    echo "== the reference caster, --xla_gpu_autotune_level=0"
+    XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 60 python experiments/bench_render.py \
+      --scenes office --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only caster \
+      --json "$OUT/bench_render_caster.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 bench)
@@ -92,7 +81,7 @@ bench)
       --steps 20 --reference-camera --json "$OUT/bench_env.json"
     echo "== bench_train (with one profiled chunk per configuration)"
     timeout 400 python experiments/bench_train.py --algos eirm --num-envs 256 --iterations 4 \
-      --chunks 3 --batch-size 256,1024 --seeds 1,3 --profile /tmp/prof --json "$OUT/bench_train.json"
+      --chunks 2 --batch-size 256,1024 --seeds 1,3 --profile /tmp/prof --json "$OUT/bench_train.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 quick)
