@@ -18,9 +18,10 @@ SIZES = dict(image_height=8, image_width=10, num_envs=4, buffer_size=64, virtual
 
 @pytest.fixture(scope="module")
 def setup():
-    # with --model-latent, so that one compiled trainer also serves the latent test below
+    # with --model-latent, so that one compiled trainer also serves the latent test below, and
+    # half of each batch synthetic (mbpo's default tenth is one sample of this tiny batch)
     cfg, _ = resolve(TrainConfig(scene="office", algo="mbpo", noise="high", model_latent=True,
-                                 **SIZES), "cpu")
+                                 real_ratio=0.5, **SIZES), "cpu")
     trainer = Trainer(cfg)
     assert trainer.n_virtual > 0
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
