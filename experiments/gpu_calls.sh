@@ -68,10 +68,16 @@ camera)
     echo "== bench_render 1024, 4096"; timeout 330 python experiments/bench_render.py \
       --scenes office --num-envs 1024,4096 --sizes 128x160 --isolate-s 45 --mjx-ray-max-envs 1024 \
       --profile /tmp/prof --json "$OUT/bench_render.json"
+    # the fusion autotuner alone (native against Triton emitters; tue-bmd/zea#599 reports the
+    # same catastrophic compile for large reductions), then all autotuning
+    echo "== the reference caster, --xla_gpu_experimental_enable_fusion_autotuner=false"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 60 python \
+      experiments/bench_render.py --scenes office --num-envs 4096 --sizes 128x160 \
+      --mjx-ray-max-envs 0 --only caster --json "$OUT/bench_render_caster.json"
     echo "== the reference caster, --xla_gpu_autotune_level=0"
     XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 60 python experiments/bench_render.py \
       --scenes office --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only caster \
-      --json "$OUT/bench_render_caster.json"
+      --json "$OUT/bench_render_caster_noautotune.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 bench)
@@ -79,6 +85,10 @@ bench)
   {
     echo "== bench_env"; timeout 120 python experiments/bench_env.py --scene office --num-envs 1024 \
       --steps 20 --reference-camera --json "$OUT/bench_env.json"
+    echo "== bench_env 4096, the fusion autotuner off (its rangefinder casts distances alone)"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
+      experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
+      --json "$OUT/bench_env_4096.json"
     echo "== bench_train (with one profiled chunk per configuration)"
     timeout 400 python experiments/bench_train.py --algos eirm --num-envs 256 --iterations 4 \
       --chunks 2 --batch-size 256,1024 --seeds 1,3 --profile /tmp/prof --json "$OUT/bench_train.json"
