@@ -90,8 +90,11 @@ bench)
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
       --json "$OUT/bench_env_4096.json"
     echo "== bench_train (with one profiled chunk per configuration)"
+    # bfloat16, the GPU preset's encoder (sessions 5-6 timed float32 at batch 256, one seed:
+    # 35.8-36.6k gradient samples/s), after the random-offset fix
     timeout 400 python experiments/bench_train.py --algos eirm --num-envs 256 --iterations 4 \
-      --chunks 2 --batch-size 256,1024 --seeds 1,3 --profile /tmp/prof --json "$OUT/bench_train.json"
+      --chunks 2 --batch-size 256,1024 --seeds 1,3 --encoder-dtype bfloat16 --profile /tmp/prof \
+      --json "$OUT/bench_train.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 quick)
