@@ -119,6 +119,18 @@ def fusion_sources(hlo_dir: str, top: int = 4, module: str | None = None
     return out
 
 
+def kernel_sources(kernel: str, sources: dict, by_kernel: dict | None = None) -> list[str]:
+    """The source lines of the fusion a profiled kernel runs: a GPU kernel carries its fusion's
+    HLO name with "." written "_" (`loop_multiply_fusion.3` runs as `loop_multiply_fusion_3`),
+    and an exact name is never matched by prefix (`loop_multiply_fusion` is another fusion).
+    `by_kernel` is `sources` keyed that way, if the caller has built it already."""
+    if kernel in sources:
+        return sources[kernel]
+    if by_kernel is None:
+        by_kernel = {k.replace(".", "_"): v for k, v in sources.items()}
+    return by_kernel.get(kernel, [])
+
+
 def profile(fn, args, logdir: str, top: int = 15, hlo_dir: str | None = None,
             module: str | None = None):
     """One call of `fn(*args)` under the XLA profiler: (summary, fn's output). The summary has
@@ -156,15 +168,13 @@ def profile(fn, args, logdir: str, top: int = 15, hlo_dir: str | None = None,
     if module is None and getattr(fn, "__name__", None):
         module = f"jit_{fn.__name__}"
     sources = fusion_sources(hlo_dir, module=module) if hlo_dir else {}
-    by_kernel = {k.replace(".", "_"): v for k, v in sources.items()}
+    by_kernel = {k.replace(".", "_"): v for k, v in sources.items()}  # see kernel_sources
     rows = []
     for n in ranked:
         row = dict(name=n, total_ms=total[n] / 1e3, calls=count[n],
                    share=total[n] / busy if busy else 0.0)
         if sources:
-            # a GPU kernel is named after its fusion with "." written "_" (the HLO text's
-            # `loop_multiply_fusion.3` runs as `loop_multiply_fusion_3`)
-            row["source"] = sources.get(n, by_kernel.get(n, []))
+            row["source"] = kernel_sources(n, sources, by_kernel)
         rows.append(row)
     return dict(trace=files[-1], device_streams=sorted(names[p] for p in device),
                 busy_ms=busy / 1e3, ops=len(total), launches=len(spans), top=rows), out

@@ -1,0 +1,73 @@
+"""experiments/profiling.py reads XLA's HLO dump back to source lines: both metadata forms
+(older `source_file`/`source_line`, newer `stack_frame_id` into the module's tables), and a GPU
+kernel's name (`_3`) matched to its fusion (`.3`), never to a fusion whose name is a prefix."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments.profiling import fusion_sources, kernel_sources  # noqa: E402
+
+NEW = '''HloModule jit_chunk, is_scheduled=true
+
+FileNames
+1 "/w/eirm_jax/networks.py"
+2 "/w/eirm_jax/replay.py"
+
+FunctionNames
+1 "random_shift"
+2 "RealBuffer._stack"
+
+FileLocations
+1 {file_name_id=1 function_name_id=1 line=167 end_line=167 column=4 end_column=10}
+2 {file_name_id=2 function_name_id=2 line=129 end_line=129 column=4 end_column=10}
+
+StackFrames
+1 {file_location_id=1 parent_frame_id=1}
+2 {file_location_id=2 parent_frame_id=2}
+
+%fused_multiply (p: u32[4]) -> u32[4] {
+  %p = u32[4]{0} parameter(0)
+  ROOT %x = u32[4]{0} xor(%p, %p), metadata={op_name="xor" stack_frame_id=2}
+}
+
+%fused_multiply.3 (p: u32[4]) -> u32[4] {
+  %p = u32[4]{0} parameter(0)
+  %a = u32[4]{0} add(%p, %p), metadata={op_name="add" stack_frame_id=1}
+  ROOT %b = u32[4]{0} xor(%a, %p), metadata={op_name="xor" stack_frame_id=1}
+}
+
+ENTRY %main (arg: u32[4]) -> u32[4] {
+  %arg = u32[4]{0} parameter(0)
+  %loop_multiply_fusion = u32[4]{0} fusion(%arg), kind=kLoop, calls=%fused_multiply
+  ROOT %loop_multiply_fusion.3 = u32[4] fusion(%loop_multiply_fusion), calls=%fused_multiply.3
+}
+'''
+
+OLD = '''HloModule jit_run
+
+%fused_reduce (p: f32[8]) -> f32[] {
+  %p = f32[8]{0} parameter(0)
+  ROOT %r = f32[] reduce(%p), metadata={source_file="/w/envs/raycast.py" source_line=404}
+}
+
+ENTRY %main (arg: f32[8]) -> f32[] {
+  %arg = f32[8]{0} parameter(0)
+  ROOT %input_reduce_fusion.1 = f32[] fusion(%arg), kind=kInput, calls=%fused_reduce
+}
+'''
+
+
+def test_fusion_sources_and_kernel_names(tmp_path):
+    (tmp_path / "module_0001.jit_chunk.sm_9.0a_gpu_after_optimizations.txt").write_text(NEW)
+    (tmp_path / "module_0002.jit_run.sm_9.0a_gpu_after_optimizations.txt").write_text(OLD)
+    sources = fusion_sources(str(tmp_path), module="jit_chunk")
+    assert sources["loop_multiply_fusion.3"] == ["networks.py:167 random_shift (2)"]
+    assert sources["loop_multiply_fusion"] == ["replay.py:129 RealBuffer._stack (1)"]
+    assert "input_reduce_fusion.1" not in sources  # another module's
+    # the GPU kernel of fusion `.3` is `_3`, and it is not the unsuffixed fusion
+    assert kernel_sources("loop_multiply_fusion_3", sources) == sources["loop_multiply_fusion.3"]
+    assert kernel_sources("loop_multiply_fusion", sources) == sources["loop_multiply_fusion"]
+    assert kernel_sources("loop_multiply_fusion_7", sources) == []
+    old = fusion_sources(str(tmp_path), module="jit_run")
+    assert kernel_sources("input_reduce_fusion_1", old) == ["raycast.py:404 (1)"]
