@@ -30,6 +30,19 @@ MAZE_BRANCHES = (
     ((2, 0), (3, 0)), ((3, 0), (4, 0)), ((4, 0), (4, 1)), ((4, 1), (3, 1)), ((4, 1), (5, 1)),
     ((5, 1), (5, 0)), ((3, 2), (4, 2)), ((4, 2), (5, 2)), ((4, 3), (5, 3)),
 )
+# maze_forward (session 6): the same grid, corridors and movers; a route that turns four times,
+# always toward the goal (8.35 m), and blind openings at four of its cells only (a column-0 dead
+# end, a long one running south then east, a stub west of the last turn, the narrow column past
+# the goal). `maze` is harder than the paper's maze appears to be: MPC-CBF with the map reaches
+# its goal in 35 % of level-0 episodes (the paper's MPC-CBF about 0.56 at level 2, its SAC about
+# 0.51, zero-shot), here in 75 % (NOTES.md).
+MAZE_FORWARD_ROUTE = ((0, 0), (1, 0), (1, 1), (1, 2), (2, 2), (3, 2), (3, 3), (4, 3))
+MAZE_FORWARD_BRANCHES = (
+    ((1, 1), (0, 1)), ((0, 1), (0, 2)), ((0, 2), (0, 3)),  # column 0 (a mover)
+    ((2, 2), (2, 1)), ((2, 1), (2, 0)), ((2, 0), (3, 0)), ((3, 0), (4, 0)),  # row 0 (a mover)
+    ((3, 3), (2, 3)),  # west of the last turn
+    ((4, 3), (5, 3)), ((5, 3), (5, 2)),  # past the goal, into the narrow column
+)
 
 
 def maze_grid_lines() -> tuple[list[float], list[float]]:
@@ -52,7 +65,8 @@ def maze_cell(col: int, row: int) -> tuple[float, float, float, float]:
 def maze_mover_lanes() -> tuple[tuple[tuple[float, float, float, float], str], ...]:
     """Three moving obstacles (radius 0.12 m), each turning back at its corridor's end walls: one
     on the route, hugging the north wall of the row-2 corridor (cells 1-2) so that 0.9 m stay free
-    beside it, and one in each of the row-0 (cells 3-4) and column-0 (rows 1-3) dead ends."""
+    beside it, and one in each of the row-0 (cells 3-4) and column-0 (rows 1-3) dead ends. Both
+    mazes (maze, maze_forward) have these corridors."""
     xs, ys = maze_grid_lines()
     t = WALL_THICKNESS / 2 + 0.15
     mid = lambda a, b: (a + b) / 2  # noqa: E731
@@ -88,4 +102,17 @@ MAZE = SceneSpec(
                  for lane, axis in maze_mover_lanes()),
 )
 
-BUILTIN_SCENES = (OFFICE, CANTEEN, MAZE)
+MAZE_FORWARD = SceneSpec(
+    name="maze_forward",
+    xml="maze_forward.xml",
+    description="unseen maze, variant: corridors 0.6-1.2 m, four turns toward the goal, blind "
+                "corners, 3 moving obstacles",
+    training=False,
+    start_region=maze_cell(0, 0),
+    goal_region=maze_cell(*MAZE_FORWARD_ROUTE[-1]),
+    min_start_goal_distance=3.0,
+    movers=tuple(MoverSpec(lane=lane, axis=axis, speed_range=(0.3, 0.8))
+                 for lane, axis in maze_mover_lanes()),
+)
+
+BUILTIN_SCENES = (OFFICE, CANTEEN, MAZE, MAZE_FORWARD)

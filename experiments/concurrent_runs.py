@@ -85,6 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--maze-deadline-s", type=float, default=None,
                     help="when the maze tests are stopped (default: --deadline-s + 30)")
     ap.add_argument("--maze-episodes", type=int, default=20)
+    ap.add_argument("--maze-scenes", default="maze",
+                    help="the held-out scenes of the zero-shot test, comma-separated")
     ap.add_argument("--pack", default=None,
                     help="where the tarball goes (default OUT.tar.gz); with --out outside the "
                          "folder that comes home, only the pack and --video files travel")
@@ -107,7 +109,7 @@ def main(argv=None) -> int:
     pack(out, target)
     if args.maze_episodes:
         tests = {name: [sys.executable, "-m", "eirm_jax.evaluate", "--run", str(out / name),
-                        "--scenes", "maze", "--episodes", str(args.maze_episodes),
+                        "--scenes", args.maze_scenes, "--episodes", str(args.maze_episodes),
                         "--out", str(out / name / "maze.jsonl")]
                  for name, code in codes.items() if code == 0}
         launch(tests, out, target, env, args.maze_deadline_s or args.deadline_s + 30, "_maze")

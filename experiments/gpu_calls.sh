@@ -45,7 +45,8 @@ canteen)
     "--scene canteen --eval-episodes 100 --time-limit-s $T"
   ;;
 multiscene)
-  train_eirm "--deadline-s 540 --maze-deadline-s 590 --maze-episodes 20" \
+  # the zero-shot test in both mazes (maze_forward: session 6's variant, nearer the paper's)
+  train_eirm "--deadline-s 530 --maze-deadline-s 590 --maze-episodes 20 --maze-scenes maze,maze_forward" \
     "--scene office,canteen --eval-episodes 50 --time-limit-s 400"
   ;;
 mbpo)

@@ -1,4 +1,5 @@
-"""Writes the scene MJCF files in this folder (office.xml, canteen.xml, maze.xml).
+"""Writes the scene MJCF files in this folder (office.xml, canteen.xml, maze.xml,
+maze_forward.xml).
 
 The scenes are furnished rooms made of many boxes; writing them by hand invites typos, so this
 script lays them out and the XML it writes is committed. `tests/test_scenes_xml.py` checks that
@@ -26,8 +27,8 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from envs.scenes import (  # noqa: E402  (layout numbers shared with the scene descriptions)
-    CANTEEN_LANES, MAZE_BRANCHES, MAZE_COLUMNS, MAZE_ROUTE, MAZE_ROWS, WALL_THICKNESS,
-    maze_grid_lines, maze_mover_lanes,
+    CANTEEN_LANES, MAZE_BRANCHES, MAZE_COLUMNS, MAZE_FORWARD_BRANCHES, MAZE_FORWARD_ROUTE,
+    MAZE_ROUTE, MAZE_ROWS, WALL_THICKNESS, maze_grid_lines, maze_mover_lanes,
 )
 
 WALL_HEIGHT = 2.0
@@ -104,15 +105,23 @@ class SceneWriter:
             ' contype="0" conaffinity="1"/>'
         )
 
-    def wall(self, x0: float, y0: float, x1: float, y1: float, colour: str = "wall") -> None:
-        """An axis-aligned wall segment from (x0, y0) to (x1, y1), centred on that line."""
+    def wall(self, x0: float, y0: float, x1: float, y1: float, colour: str = "wall",
+             ends: tuple[float, float] = (1.0, 1.0)) -> None:
+        """An axis-aligned wall segment from (x0, y0) to (x1, y1), centred on that line. Each end
+        reaches `ends` half thicknesses past its point: 1 covers the junction's square, -1 stops
+        at the face of the wall that covers it, 0 ends inside a wall running through the point.
+        `maze()` chooses them so that two walls meeting at a junction never have coincident
+        faces there (a ray hitting such a face would see two geoms at one distance)."""
         t = WALL_THICKNESS / 2
+        if x0 > x1 or y0 > y1:
+            x0, y0, x1, y1, ends = x1, y1, x0, y0, ends[::-1]
+        lo_off, hi_off = (t * e for e in ends)
         if abs(y1 - y0) < 1e-9:  # horizontal
-            lo, hi = sorted((x0, x1))
-            self.floor_box("wall", (lo + hi) / 2, y0, (hi - lo) / 2 + t, t, WALL_HEIGHT, colour)
+            lo, hi = x0 - lo_off, x1 + hi_off
+            self.floor_box("wall", (lo + hi) / 2, y0, (hi - lo) / 2, t, WALL_HEIGHT, colour)
         elif abs(x1 - x0) < 1e-9:  # vertical
-            lo, hi = sorted((y0, y1))
-            self.floor_box("wall", x0, (lo + hi) / 2, t, (hi - lo) / 2 + t, WALL_HEIGHT, colour)
+            lo, hi = y0 - lo_off, y1 + hi_off
+            self.floor_box("wall", x0, (lo + hi) / 2, t, (hi - lo) / 2, WALL_HEIGHT, colour)
         else:
             raise ValueError("walls are axis-aligned")
 
@@ -205,44 +214,68 @@ def canteen() -> SceneWriter:
     return w
 
 
-def maze_passages() -> set[frozenset]:
-    pairs = list(zip(MAZE_ROUTE[:-1], MAZE_ROUTE[1:])) + list(MAZE_BRANCHES)
+def maze_passages(route=MAZE_ROUTE, branches=MAZE_BRANCHES) -> set[frozenset]:
+    pairs = list(zip(route[:-1], route[1:])) + list(branches)
     return {frozenset(p) for p in pairs}
 
 
-def maze() -> SceneWriter:
+def maze(name="maze", route=MAZE_ROUTE, branches=MAZE_BRANCHES) -> SceneWriter:
     xs, ys = maze_grid_lines()
-    w = SceneWriter("maze", xs[-1], ys[-1])
+    w = SceneWriter(name, xs[-1], ys[-1])
     w.half_x, w.half_y = xs[-1], ys[-1]
-    open_ = maze_passages()
+    open_ = maze_passages(route, branches)
     ncol, nrow = len(MAZE_COLUMNS), len(MAZE_ROWS)
     colours = ("wall", "wall_alt")
-    # Vertical walls on grid line x_i between cells (i-1, r) and (i, r); merge runs of closed
-    # edges into one box each so the scene has few geoms.
+    # closed edges: vertical (i, r) on grid line x_i between cells (i-1, r) and (i, r), horizontal
+    # (c, j) on grid line y_j between cells (c, j-1) and (c, j)
+    def v_closed(i, r):
+        return 0 <= r < nrow and (i in (0, ncol) or frozenset({(i - 1, r), (i, r)}) not in open_)
+
+    def h_closed(c, j):
+        return 0 <= c < ncol and (j in (0, nrow) or frozenset({(c, j - 1), (c, j)}) not in open_)
+
+    # At a grid point a wall ending where another runs through ends inside it (0); otherwise a
+    # horizontal wall covers the junction's square (1) and a vertical one ending there stops at
+    # the horizontal wall's face (-1), or covers the square where no horizontal wall is (1).
+    # Runs of closed edges merge into one box each so the scene has few geoms.
+    def v_end(i, j):
+        if h_closed(i - 1, j) and h_closed(i, j):
+            return 0.0
+        return -1.0 if h_closed(i - 1, j) or h_closed(i, j) else 1.0
+
+    def h_end(c, j):
+        return 0.0 if v_closed(c, j - 1) and v_closed(c, j) else 1.0
+
     for i in range(ncol + 1):
         run_start = None
         for r in range(nrow + 1):
-            closed = r < nrow and (i in (0, ncol) or frozenset({(i - 1, r), (i, r)}) not in open_)
+            closed = v_closed(i, r)
             if closed and run_start is None:
                 run_start = r
             if not closed and run_start is not None:
-                w.wall(xs[i], ys[run_start], xs[i], ys[r], colours[i % 2])
+                ends = (v_end(i, run_start), v_end(i, r))
+                w.wall(xs[i], ys[run_start], xs[i], ys[r], colours[i % 2], ends)
                 run_start = None
     for j in range(nrow + 1):
         run_start = None
         for c in range(ncol + 1):
-            closed = c < ncol and (j in (0, nrow) or frozenset({(c, j - 1), (c, j)}) not in open_)
+            closed = h_closed(c, j)
             if closed and run_start is None:
                 run_start = c
             if not closed and run_start is not None:
-                w.wall(xs[run_start], ys[j], xs[c], ys[j], colours[(j + 1) % 2])
+                ends = (h_end(run_start, j), h_end(c, j))
+                w.wall(xs[run_start], ys[j], xs[c], ys[j], colours[(j + 1) % 2], ends)
                 run_start = None
     lanes = [lane for lane, _ in maze_mover_lanes()]
     w.movers(len(lanes), 0.12, 0.8, [((a + b) / 2, (c + d) / 2) for a, b, c, d in lanes])
     return w
 
 
-SCENES = {"office": office, "canteen": canteen, "maze": maze}
+def maze_forward() -> SceneWriter:
+    return maze("maze_forward", MAZE_FORWARD_ROUTE, MAZE_FORWARD_BRANCHES)
+
+
+SCENES = {"office": office, "canteen": canteen, "maze": maze, "maze_forward": maze_forward}
 
 
 def main() -> None:

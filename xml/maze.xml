@@ -10,18 +10,18 @@
     <body name="mover_0" mocap="true" pos="-0.85 1.03 0.4"><geom name="mover_0" type="capsule" size="0.12 0.28" rgba="0.85 0.20 0.20 1" contype="0" conaffinity="1"/></body>
     <body name="mover_1" mocap="true" pos="1.5 -1.8 0.4"><geom name="mover_1" type="capsule" size="0.12 0.28" rgba="0.95 0.60 0.10 1" contype="0" conaffinity="1"/></body>
     <body name="mover_2" mocap="true" pos="-2.7 0.65 0.4"><geom name="mover_2" type="capsule" size="0.12 0.28" rgba="0.60 0.20 0.70 1" contype="0" conaffinity="1"/></body>
-    <geom name="wall_0" type="box" pos="-3.35 0 1" size="0.05 2.5 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
-    <geom name="wall_1" type="box" pos="-2.05 0.6 1" size="0.05 0.7 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
-    <geom name="wall_2" type="box" pos="0.35 -0.6 1" size="0.05 0.6 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
-    <geom name="wall_3" type="box" pos="0.35 1.85 1" size="0.05 0.65 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
-    <geom name="wall_4" type="box" pos="2.65 -1.8 1" size="0.05 0.7 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
-    <geom name="wall_5" type="box" pos="3.35 0 1" size="0.05 2.5 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
+    <geom name="wall_0" type="box" pos="-3.35 0 1" size="0.05 2.4 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
+    <geom name="wall_1" type="box" pos="-2.05 0.55 1" size="0.05 0.65 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
+    <geom name="wall_2" type="box" pos="0.35 -0.575 1" size="0.05 0.525 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
+    <geom name="wall_3" type="box" pos="0.35 1.875 1" size="0.05 0.575 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
+    <geom name="wall_4" type="box" pos="2.65 -1.775 1" size="0.05 0.675 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
+    <geom name="wall_5" type="box" pos="3.35 0 1" size="0.05 2.4 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
     <geom name="wall_6" type="box" pos="0 -2.45 1" size="3.4 0.05 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
-    <geom name="wall_7" type="box" pos="-2.15 -1.15 1" size="1.25 0.05 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
+    <geom name="wall_7" type="box" pos="-2.125 -1.15 1" size="1.225 0.05 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
     <geom name="wall_8" type="box" pos="0.85 -1.15 1" size="0.55 0.05 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
-    <geom name="wall_9" type="box" pos="1.2 -0.05 1" size="2.2 0.05 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
+    <geom name="wall_9" type="box" pos="1.175 -0.05 1" size="2.175 0.05 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
     <geom name="wall_10" type="box" pos="-0.85 1.25 1" size="1.25 0.05 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
-    <geom name="wall_11" type="box" pos="2.35 1.25 1" size="1.05 0.05 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
+    <geom name="wall_11" type="box" pos="2.325 1.25 1" size="1.025 0.05 1" rgba="0.86 0.82 0.74 1" contype="0" conaffinity="1"/>
     <geom name="wall_12" type="box" pos="0 2.45 1" size="3.4 0.05 1" rgba="0.62 0.72 0.80 1" contype="0" conaffinity="1"/>
   </worldbody>
 </mujoco>
