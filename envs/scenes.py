@@ -35,7 +35,7 @@ MAZE_BRANCHES = (
 # end, a long one running south then east, a stub west of the last turn, the narrow column past
 # the goal). `maze` is harder than the paper's maze appears to be: MPC-CBF with the map reaches
 # its goal in 35 % of level-0 episodes (the paper's MPC-CBF about 0.56 at level 2, its SAC about
-# 0.51, zero-shot), here in 75 % (NOTES.md).
+# 0.51, zero-shot), here in 65-75 % (NOTES.md).
 MAZE_FORWARD_ROUTE = ((0, 0), (1, 0), (1, 1), (1, 2), (2, 2), (3, 2), (3, 3), (4, 3))
 MAZE_FORWARD_BRANCHES = (
     ((1, 1), (0, 1)), ((0, 1), (0, 2)), ((0, 2), (0, 3)),  # column 0 (a mover)
