@@ -319,7 +319,6 @@ class CulledCaster:
                              f"{', '.join(SELECTIONS)}")
         self.selection = selection
         geom_ids = np.asarray(sorted(set(int(g) for g in geom_ids)), np.int32)
-        self.full = RayCaster(model, geom_ids)  # normals, and the reference
         upright = _upright_geoms(model, geom_ids)
         size = np.asarray(model.geom_size[geom_ids], np.float32)
         radius = np.hypot(size[:, 0], size[:, 1])

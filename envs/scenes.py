@@ -90,29 +90,25 @@ CANTEEN = SceneSpec(
     movers=tuple(MoverSpec(lane=lane, axis=axis) for lane, axis in CANTEEN_LANES),
 )
 
-MAZE = SceneSpec(
-    name="maze",
-    xml="maze.xml",
-    description="unseen maze (Fig. 3c): corridors 0.6-1.2 m, six turns, 3 moving obstacles",
-    training=False,
-    start_region=maze_cell(0, 0),
-    goal_region=maze_cell(*MAZE_ROUTE[-1]),
-    min_start_goal_distance=3.0,
-    movers=tuple(MoverSpec(lane=lane, axis=axis, speed_range=(0.3, 0.8))
-                 for lane, axis in maze_mover_lanes()),
-)
+def _maze(name: str, description: str, route) -> SceneSpec:
+    """A held-out maze on the shared grid: its file is `<name>.xml` (xml/generate.py), the
+    episode starts in the entrance cell and the goal lies in `route`'s last cell."""
+    return SceneSpec(
+        name=name,
+        xml=f"{name}.xml",
+        description=description,
+        training=False,
+        start_region=maze_cell(0, 0),
+        goal_region=maze_cell(*route[-1]),
+        min_start_goal_distance=3.0,
+        movers=tuple(MoverSpec(lane=lane, axis=axis, speed_range=(0.3, 0.8))
+                     for lane, axis in maze_mover_lanes()),
+    )
 
-MAZE_FORWARD = SceneSpec(
-    name="maze_forward",
-    xml="maze_forward.xml",
-    description="unseen maze, variant: corridors 0.6-1.2 m, four turns toward the goal, blind "
-                "corners, 3 moving obstacles",
-    training=False,
-    start_region=maze_cell(0, 0),
-    goal_region=maze_cell(*MAZE_FORWARD_ROUTE[-1]),
-    min_start_goal_distance=3.0,
-    movers=tuple(MoverSpec(lane=lane, axis=axis, speed_range=(0.3, 0.8))
-                 for lane, axis in maze_mover_lanes()),
-)
+
+MAZE = _maze("maze", "unseen maze (Fig. 3c): corridors 0.6-1.2 m, six turns, 3 moving obstacles",
+             MAZE_ROUTE)
+MAZE_FORWARD = _maze("maze_forward", "unseen maze, variant: corridors 0.6-1.2 m, four turns "
+                     "toward the goal, blind corners, 3 moving obstacles", MAZE_FORWARD_ROUTE)
 
 BUILTIN_SCENES = (OFFICE, CANTEEN, MAZE, MAZE_FORWARD)
