@@ -9,6 +9,8 @@
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
+#     bash experiments/gpu_calls.sh repro_a      # issue 11: the office reproduction, part 1
+#     bash experiments/gpu_calls.sh repro_b      # issue 11: part 2 (carry .repro/), + a GIF
 #
 # Everything goes under $OUT in at most 8 files (the device returns no more): gpu.txt (card,
 # commit), log.txt, runs.tar.gz or the benchmarks' JSON, and a GIF.
@@ -36,7 +38,36 @@ act_benches() {
     --json "$OUT/bench_act_graphs.json"
 }
 
+# the office reproduction at REPRO_STEPS env steps per seed (default 24k), 3 seeds, in two calls
+# (the device's 30 minutes per session allow about two ~9-minute calls): $1 the methods, $2 the
+# --jobs. Part 2 continues the directory part 1 brought back (carried as .repro/repro): finished
+# runs are reused, so its report covers all six methods. Packed every 45 s, checkpoints left out.
+reproduce() {
+  mkdir -p /tmp/w
+  if [ -d .repro/repro ]; then cp -r .repro/repro /tmp/w/repro; fi
+  ( while sleep 45; do tar --exclude=checkpoints -czf "$OUT/repro.tgz.part" -C /tmp/w repro \
+      2>/dev/null && mv "$OUT/repro.tgz.part" "$OUT/repro.tar.gz"; done ) &
+  local packer=$!
+  date -u; timeout "${REPRO_TIMEOUT_S:-520}" python -m experiments.reproduce \
+    --scene office --seeds 0,1,2 --algos "$1" --jobs "$2" --total-steps "${REPRO_STEPS:-24000}" \
+    --buffer-size "${REPRO_STEPS:-24000}" --time-limit-s "${REPRO_TRAIN_S:-380}" \
+    --no-checkpoint-buffers --out /tmp/w/repro
+  echo "reproduce exited with $? at $(date -u)"
+  kill $packer 2>/dev/null
+  tar --exclude=checkpoints -czf "$OUT/repro.tar.gz" -C /tmp/w repro
+}
+
 case "${1:-}" in
+repro_a)
+  reproduce sac,sac_lag,mbpo,mpc_cbf 4 > "$OUT/log.txt" 2>&1
+  ;;
+repro_b)
+  # eirm and smbpo, then the report over all six, and a GIF of the reproduction's eirm agent
+  reproduce sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm 2 > "$OUT/log.txt" 2>&1
+  timeout 90 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
+    --noise level0 --episodes 8 --video "$OUT/eirm_office.gif" --video-episodes 2 \
+    --video-stride 2 >> "$OUT/log.txt" 2>&1
+  ;;
 canteen)
   # TRAIN_S (default 400) trades the training budget against the call's exposure to a machine
   # taken back mid-call: 400 s of training is about 9 minutes of call
@@ -108,7 +139,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 canteen|multiscene|mbpo|camera|bench|quick" >&2; exit 2
+  echo "usage: $0 repro_a|repro_b|canteen|multiscene|mbpo|camera|bench|quick" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"

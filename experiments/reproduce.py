@@ -2,7 +2,8 @@
 Table IV protocol, write the table and Figs. 5-9.
 
     python -m experiments.reproduce --scene office --seeds 0,1,2 \
-        [--algos sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm] [--ablations] [--out DIR] [--smoke]
+        [--algos sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm] [--ablations] [--out DIR] [--smoke] \
+        [--jobs N]
 
 Per learning method one training program with its seeds vmapped (`eirm_jax.train.run`, the
 GPU or CPU preset of `eirm_jax.config.resolve`, or the tiny `--smoke` size), in
@@ -14,6 +15,12 @@ the maze zero-shot test is `run_evaluation(--scenes maze, 20 episodes)`; MPC-CBF
 `python -m eirm_jax.evaluate --controller mpc_cbf`'s code on the same levels. CT (computing time
 per 200-decision episode) is 200 x the batch-1 latency of the deployed act function, measured here.
 
+With --jobs N, up to N methods train and test at once, each in its own process on the same
+accelerator (an equal share of its memory each, XLA_PYTHON_CLIENT_MEM_FRACTION = 0.9 / N unless
+set): the learner of one method is latency-bound at the paper's batch, so several fill a GPU
+that one leaves idle. Each process's log is DIR/runs/<scene>_<algo>/reproduce.log. The computing
+times are then measured one method at a time, on an otherwise idle device.
+
 DIR receives: table4.md, fig5_training.png, fig6_pl_al.png, fig7_maze.png,
 fig8_trajectories.png, fig9_ablation.png (with --ablations) and summary.json.
 """
@@ -23,8 +30,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import pathlib
+import shlex
+import signal
 import statistics
+import subprocess
 import sys
 import time
 
@@ -92,6 +103,10 @@ class Plan:
     total_steps: int | None
     time_limit_s: float | None
     checkpoint_buffers: bool = True
+    buffer_size: int | None = None
+    jobs: int = 1
+    method_only: bool = False  # a --jobs worker: train and test its one method, no report
+    maze: bool = True  # a --jobs worker of an ablation skips the maze test
 
     @property
     def learners(self) -> tuple[str, ...]:
@@ -119,6 +134,13 @@ def parse(argv=None) -> Plan:
     ap.add_argument("--no-checkpoint-buffers", dest="checkpoint_buffers", action="store_false",
                     help="checkpoints without the replay (evaluable, small enough to travel; a "
                          "run interrupted before its end then starts again instead of resuming)")
+    ap.add_argument("--buffer-size", type=int, default=None,
+                    help="replay capacity per seed (default: the preset's; a short run needs "
+                         "no more than its --total-steps, and several --jobs share the memory)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="methods trained and tested at once, one process each (default 1)")
+    ap.add_argument("--method-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--no-maze", dest="maze", action="store_false", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.scene not in envs.registered():
         refuse("scene", a.scene, ", ".join(envs.registered()))
@@ -132,16 +154,19 @@ def parse(argv=None) -> Plan:
     algos = tuple(x for x in a.algos.split(",") if x)
     if not algos or any(x not in allowed for x in algos):
         refuse("algos", a.algos, ", ".join(allowed))
+    if a.method_only and len(algos) != 1:
+        refuse("algos", a.algos, "one method with --method-only (a --jobs worker)")
     ablations = tuple(x for x in a.ablations.split(",") if x)
     if any(x not in NAMES for x in ablations):
         refuse("ablations", a.ablations, ", ".join(NAMES))
-    for flag in ("episodes", "maze_episodes", "total_steps"):
+    for flag in ("episodes", "maze_episodes", "total_steps", "buffer_size", "jobs"):
         v = getattr(a, flag)
         if v is not None and v <= 0:
             refuse(flag, v, "a positive integer")
     return Plan(a.scene, seeds, algos, ablations, pathlib.Path(a.out), a.smoke,
                 a.episodes or (2 if a.smoke else 100), a.maze_episodes or (2 if a.smoke else 20),
-                a.total_steps, a.time_limit_s, a.checkpoint_buffers)
+                a.total_steps, a.time_limit_s, a.checkpoint_buffers, a.buffer_size, a.jobs,
+                a.method_only, a.maze)
 
 
 # ----------------------------------------------------------------------------- stages
@@ -175,6 +200,8 @@ def run_config(plan: Plan, algo: str):
         kw = dict(SMOKE) if plan.smoke else {}
         if plan.total_steps:
             kw["total_steps"] = plan.total_steps
+        if plan.buffer_size:
+            kw["buffer_size"] = plan.buffer_size
         kw["eval_episodes"] = plan.episodes
         cfg = TrainConfig(scene=plan.scene, algo=algo, seeds=",".join(map(str, plan.seeds)),
                           out=str(d), time_limit_s=plan.time_limit_s,
@@ -520,6 +547,99 @@ def fig9(plan: Plan, path: pathlib.Path) -> dict:
 
 
 # ----------------------------------------------------------------------------- driver
+class MethodFailed(RuntimeError):
+    """A --jobs worker exited with an error (its log names the cause)."""
+
+
+def worker_command(plan: Plan, algo: str) -> list[str]:
+    """The command line of the --jobs worker that trains (or tests) `algo` alone."""
+    cmd = [sys.executable, "-m", "experiments.reproduce", "--method-only", "--scene", plan.scene,
+           "--seeds", ",".join(map(str, plan.seeds)), "--algos", algo, "--out", str(plan.out),
+           "--episodes", str(plan.episodes), "--maze-episodes", str(plan.maze_episodes)]
+    for flag, value in (("--total-steps", plan.total_steps), ("--time-limit-s", plan.time_limit_s),
+                        ("--buffer-size", plan.buffer_size)):
+        if value is not None:
+            cmd += [flag, str(value)]
+    cmd += (["--smoke"] if plan.smoke else []) + ([] if plan.checkpoint_buffers
+                                                  else ["--no-checkpoint-buffers"])
+    return cmd + ([] if algo in plan.algos else ["--no-maze"])
+
+
+def run_workers(plan: Plan, log) -> None:
+    """Every method of the plan trained and tested by up to plan.jobs worker processes at
+    once; returns when all have exited, raises MethodFailed naming those that failed (the
+    others' results stay on disk, reused by the next call)."""
+    methods = [m for m in dict.fromkeys(plan.algos + plan.ablations) if not _done(plan, m)]
+    if not methods:
+        return
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / min(plan.jobs, len(methods)):.2f}")
+    root = pathlib.Path(__file__).resolve().parent.parent
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
+    queue, running, failed = list(methods), {}, []
+
+    def stop(signum, frame):  # a timeout's SIGTERM stops the workers too
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        _schedule(plan, queue, running, failed, env, root, log)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        for proc, f, _ in running.values():
+            proc.terminate()
+            proc.wait()
+            f.close()
+    if failed:
+        logs = ", ".join(str(plan.out / "runs" / f"{plan.scene}_{a}" / "reproduce.log")
+                         for a in failed)
+        raise MethodFailed(f"{', '.join(failed)} failed; see {logs}")
+
+
+def _done(plan: Plan, algo: str) -> bool:
+    """Whether a method's worker has nothing left to do (trained or tested, maze tested)."""
+    d = plan.out / "runs" / f"{plan.scene}_{algo}"
+    first = d / ("eval.jsonl" if algo in CONTROLLERS else "reproduced.json")
+    return first.is_file() and (algo not in plan.algos or (d / "maze.jsonl").is_file())
+
+
+def _schedule(plan, queue, running, failed, env, root, log) -> None:
+    while queue or running:
+        while queue and len(running) < plan.jobs:
+            algo = queue.pop(0)
+            d = plan.out / "runs" / f"{plan.scene}_{algo}"
+            d.mkdir(parents=True, exist_ok=True)
+            cmd = worker_command(plan, algo)
+            with open(d / "reproduce.log", "a") as f:
+                f.write("$ " + shlex.join(cmd) + "\n")
+            f = open(d / "reproduce.log", "a")
+            running[algo] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env,
+                                              cwd=root), f, time.perf_counter())
+            log(f"{algo}: worker started ({d / 'reproduce.log'})")
+        time.sleep(0.5)
+        for algo, (proc, f, t) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            f.close()
+            del running[algo]
+            log(f"{algo}: worker exited with {proc.returncode} after "
+                f"{time.perf_counter() - t:.0f} s")
+            if proc.returncode != 0:
+                failed.append(algo)
+
+
+def method_stage(plan: Plan, log) -> None:
+    """A --jobs worker: its one method trained (learner) or tested (controller), and its maze
+    zero-shot test unless it is only an ablation."""
+    (algo,) = plan.algos
+    if algo in CONTROLLERS:
+        controller_test(plan, algo, log)
+    else:
+        train(plan, algo, log)
+    if plan.maze:
+        maze_test(plan, algo, log)
+
+
 def reproduce(plan: Plan, log=print) -> dict:
     import matplotlib
 
@@ -528,6 +648,11 @@ def reproduce(plan: Plan, log=print) -> dict:
 
     t0 = time.perf_counter()
     plan.out.mkdir(parents=True, exist_ok=True)
+    if plan.method_only:
+        method_stage(plan, log)
+        return {}
+    if plan.jobs > 1:
+        run_workers(plan, log)
     records, tests, maze, ct = {}, {}, {}, {}
     for algo in plan.learners:
         records[algo] = train(plan, algo, log)
@@ -564,7 +689,7 @@ def reproduce(plan: Plan, log=print) -> dict:
     import jax
 
     summary = {"scene": plan.scene, "seeds": list(plan.seeds), "algos": list(plan.algos),
-               "ablations": list(plan.ablations), "smoke": plan.smoke,
+               "ablations": list(plan.ablations), "smoke": plan.smoke, "jobs": plan.jobs,
                "device": jax.devices()[0].device_kind, "wall_s": time.perf_counter() - t0,
                "runs": records, "table4": tables, "maze": maze_tables, "ct_s": ct,
                "ablation_reward_ratios": ratios}
@@ -579,7 +704,7 @@ def main(argv=None) -> int:
     try:
         plan = parse(argv)
         reproduce(plan)
-    except (CheckpointError, ValueError) as e:
+    except (CheckpointError, ValueError, MethodFailed) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -71,3 +71,47 @@ def test_reproduce_smoke_trains_resumes_tests_and_reuses(tmp_path):
     assert not again.resume and not again.checkpoint_buffers
     assert (tmp_path / "light" / "runs" / "office_eirm.interrupted" / "checkpoints").is_dir()
     assert not run.exists()
+
+
+def test_jobs_workers_round_trip_run_at_most_n_at_once_and_name_failures(tmp_path, monkeypatch):
+    import dataclasses
+    import sys
+
+    import experiments.reproduce as rp
+
+    plan = parse(["--smoke", "--seeds", "0,2", "--algos", "sac,mpc_cbf", "--ablations",
+                  "eirm_wo_nu", "--jobs", "2", "--total-steps", "90", "--buffer-size", "300",
+                  "--no-checkpoint-buffers", "--out", str(tmp_path)])
+    assert run_config(plan, "sac").buffer_size == 300
+    # a worker's command line is the plan of its one method, nothing dropped
+    for algo, maze in (("sac", True), ("eirm_wo_nu", False)):
+        cmd = rp.worker_command(plan, algo)
+        assert cmd[:3] == [sys.executable, "-m", "experiments.reproduce"]
+        child = parse(cmd[3:])
+        assert child == dataclasses.replace(plan, algos=(algo,), ablations=(), jobs=1,
+                                            method_only=True, maze=maze)
+    assert main(["--method-only", "--smoke", "--algos", "sac,eirm", "--out", str(tmp_path)]) == 2
+
+    # the scheduler, with workers that record when they ran: never more than --jobs at once,
+    # each method once, the memory share set, and a failed method named with its log
+    def fake(plan, algo):
+        code = 3 if algo == "mpc_cbf" else 0
+        return [sys.executable, "-c",
+                "import os, sys, time; t = time.time(); time.sleep(0.6); "
+                f"open({str(tmp_path / algo)!r}, 'w').write(f'{{t}} {{time.time()}} ' + "
+                f"os.environ['XLA_PYTHON_CLIENT_MEM_FRACTION']); sys.exit({code})"]
+
+    monkeypatch.setattr(rp, "worker_command", fake)
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
+    try:
+        rp.run_workers(plan, log=lambda m: None)
+        raise AssertionError("a failed worker must raise")
+    except rp.MethodFailed as e:
+        assert "mpc_cbf failed" in str(e) and "office_mpc_cbf/reproduce.log" in str(e)
+        assert "sac" not in str(e).split(";")[0]
+    spans = {a: (tmp_path / a).read_text().split() for a in ("sac", "mpc_cbf", "eirm_wo_nu")}
+    assert {s[2] for s in spans.values()} == {"0.45"}
+    times = sorted((float(s[0]), float(s[1])) for s in spans.values())
+    for t in (start for start, _ in times):  # workers alive at each start
+        assert sum(a <= t < b for a, b in times) <= 2
+    assert times[2][0] >= min(times[0][1], times[1][1])  # the third waited for a free slot
