@@ -9,6 +9,7 @@
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
+#     bash experiments/gpu_calls.sh repro        # issue 11: the office reproduction, one call
 #     bash experiments/gpu_calls.sh repro_a      # issue 11: the office reproduction, part 1
 #     bash experiments/gpu_calls.sh repro_b      # issue 11: part 2 (carry .repro/), + a GIF
 #
@@ -58,6 +59,19 @@ reproduce() {
 }
 
 case "${1:-}" in
+repro)
+  # the whole office reproduction in one call: the six methods at once (REPRO_JOBS, default 6),
+  # REPRO_STEPS env steps per seed (default 16k, as much as ~5 minutes of a shared card holds),
+  # then a GIF of its eirm agent. Programs compiled by the workers are reused by the report's
+  # computing-time and Fig. 8 stages through JAX's persistent compilation cache.
+  export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
+  REPRO_STEPS=${REPRO_STEPS:-16000} REPRO_TRAIN_S=${REPRO_TRAIN_S:-300} \
+    REPRO_TIMEOUT_S=${REPRO_TIMEOUT_S:-490} reproduce "${REPRO_ALGOS:-sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm}" \
+    "${REPRO_JOBS:-6}" > "$OUT/log.txt" 2>&1
+  timeout 60 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
+    --noise level0 --episodes 8 --video "$OUT/eirm_office.gif" --video-episodes 2 \
+    --video-stride 2 >> "$OUT/log.txt" 2>&1
+  ;;
 repro_a)
   reproduce sac,sac_lag,mbpo,mpc_cbf 4 > "$OUT/log.txt" 2>&1
   ;;
@@ -139,7 +153,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 repro_a|repro_b|canteen|multiscene|mbpo|camera|bench|quick" >&2; exit 2
+  echo "usage: $0 repro|repro_a|repro_b|canteen|multiscene|mbpo|camera|bench|quick" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
