@@ -212,6 +212,8 @@ class RayCaster:
                     self.groups.append((t, up and t in (GEOM_BOX, GEOM_CAPSULE), geom_ids[sel]))
         self._size = np.asarray(model.geom_size, np.float32)
         self._type = np.asarray(model.geom_type, np.int32)
+        # every geom rotated about z only: normals need a yaw, not a 3 x 3 frame (`normal`)
+        self.all_upright = bool(upright.all())
 
     @property
     def num_geoms(self) -> int:
@@ -246,11 +248,17 @@ class RayCaster:
             best_id = jnp.where(closer, id_min, best_id)
         return best_t, best_id
 
-    def normal(self, xpos, xmat, points, geom):
+    def normal(self, xpos, xmat, points, geom, general: bool = False):
         """World-frame outward normal at hit `points` (R, 3) on geoms `geom` (R,).
 
         Written as explicit per-component arithmetic on (R,) arrays (as `distance` is): a
-        batched 3 x 3 `einsum` per ray would be a separate, unfused kernel."""
+        batched 3 x 3 `einsum` per ray would be a separate, unfused kernel. When every geom of
+        the caster is upright (rotated about z only, as in the built-in scenes), the geom frame
+        is its yaw: one gather of a packed per-geom row (centre, cos, sin, half sizes, type)
+        per ray instead of six, and a 2-D rotation each way (`_normal_upright`); `general=True`
+        takes the full-frame path regardless (the reference it is tested against)."""
+        if self.all_upright and not general:
+            return self._normal_upright(xpos, xmat, points, geom)
         xpos = jnp.asarray(xpos, jnp.float32)
         xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 9))
         g = jnp.maximum(geom, 0)
@@ -276,6 +284,36 @@ class RayCaster:
         n = [x / norm for x in n]
         world = [m[:, 3 * j] * n[0] + m[:, 3 * j + 1] * n[1] + m[:, 3 * j + 2] * n[2]
                  for j in range(3)]
+        return jnp.where((geom >= 0)[:, None], jnp.stack(world, -1), 0.0)
+
+    def _normal_upright(self, xpos, xmat, points, geom):
+        """`normal` for geoms whose frame is a rotation about world z (see there)."""
+        xpos = jnp.asarray(xpos, jnp.float32)
+        xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 9))
+        # one row per geom: centre (3), cos and sin of its yaw, half sizes (3), type
+        table = jnp.concatenate([xpos, xmat[:, 0:1], xmat[:, 3:4], jnp.asarray(self._size),
+                                 jnp.asarray(self._type, jnp.float32)[:, None]], axis=1)
+        row = table[jnp.maximum(geom, 0)]  # (R, 9)
+        c, s = row[:, 3], row[:, 4]
+        rx, ry, rz = (points[:, j] - row[:, j] for j in range(3))
+        lx, ly = rx * c + ry * s, ry * c - rx * s  # world -> geom frame
+        size = [row[:, 5], row[:, 6], row[:, 7]]
+        gtype = row[:, 8]
+        local = [lx, ly, rz]
+        rel_n = [jnp.abs(local[i]) / jnp.maximum(size[i], _EPS) for i in range(3)]
+        ax0 = (rel_n[0] >= rel_n[1]) & (rel_n[0] >= rel_n[2])
+        ax1 = ~ax0 & (rel_n[1] >= rel_n[2])
+        ax2 = ~ax0 & ~ax1
+        n_box = [jnp.where(a, jnp.sign(local[i]), 0.0) for i, a in enumerate((ax0, ax1, ax2))]
+        zc = jnp.clip(rz, -size[1], size[1])
+        n_cap = [lx, ly, rz - zc]
+        is_box, is_cap = gtype == GEOM_BOX, gtype == GEOM_CAPSULE
+        is_sph = gtype == GEOM_SPHERE
+        n = [jnp.where(is_box, n_box[i], jnp.where(is_cap, n_cap[i], jnp.where(
+            is_sph, local[i], 1.0 if i == 2 else 0.0))) for i in range(3)]
+        norm = jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), _EPS)
+        nx, ny, nz = (x / norm for x in n)
+        world = [nx * c - ny * s, nx * s + ny * c, nz]  # geom -> world frame
         return jnp.where((geom >= 0)[:, None], jnp.stack(world, -1), 0.0)
 
     def cast(self, xpos, xmat, origin, dirs) -> Hit:

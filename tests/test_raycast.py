@@ -18,6 +18,7 @@ def test_matches_mj_ray(scene):
     mujoco.mj_forward(model, data)
     geo = envs.scene.SceneGeometry(spec, model)
     caster = RayCaster(model, geo.camera_geoms)
+    assert caster.all_upright  # the normals below take the yaw-only path (`_normal_upright`)
     rng = np.random.default_rng(0)
     n = 400
     x0, x1, y0, y1 = geo.bounds
@@ -58,6 +59,7 @@ def test_tilted_geoms_take_the_general_path():
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     caster = RayCaster(model, range(model.ngeom))
+    assert not caster.all_upright  # normals from the full geom frames
     assert sorted(up for _, up, _ in caster.groups) == [False, False, False, True]
     rng = np.random.default_rng(1)
     origin = np.zeros(3)
