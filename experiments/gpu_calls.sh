@@ -8,6 +8,7 @@
 #     bash experiments/gpu_calls.sh mbpo         # issue 9: mbpo, 3 seeds, two real/virtual mixes
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
+#     bash experiments/gpu_calls.sh camera_env   # issue 12: the cameras and the env at 4,096 envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
 #     bash experiments/gpu_calls.sh repro        # issue 11: the office reproduction, one call
 #     bash experiments/gpu_calls.sh repro_a      # issue 11: the office reproduction, part 1
@@ -126,6 +127,19 @@ camera)
       --json "$OUT/bench_render_caster_noautotune.json"
   } > "$OUT/log.txt" 2>&1
   ;;
+camera_env)
+  # a short call after `repro` on the same warm machine: the cameras at 4,096 envs, every frame
+  # written out, profiled; then the env step at 4,096 envs
+  {
+    echo "== bench_render 4096"; timeout 200 python experiments/bench_render.py \
+      --scenes office --num-envs 4096 --sizes 128x160 --isolate-s 38 --mjx-ray-max-envs 0 \
+      --profile /tmp/prof --json "$OUT/bench_render.json"
+    echo "== bench_env 4096, the fusion autotuner off (its rangefinder casts distances alone)"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
+      experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
+      --json "$OUT/bench_env_4096.json"
+  } > "$OUT/log.txt" 2>&1
+  ;;
 bench)
   # each stage has its own time box, so one slow stage cannot take the others' results with it
   {
@@ -153,7 +167,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 repro|repro_a|repro_b|canteen|multiscene|mbpo|camera|bench|quick" >&2; exit 2
+  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|quick" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
