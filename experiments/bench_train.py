@@ -25,6 +25,20 @@ from eirm_jax.config import TrainConfig, resolve  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
+def update_flops(trainer) -> float:
+    """Arithmetic of one actor-critic update (`Trainer._update`: batch sampling, augmentation,
+    target, critic and encoder gradients, actor, temperature, EMA), in floating-point operations:
+    XLA's cost analysis of the lowered program, every op counted once (no execution; the same on
+    any backend)."""
+    import jax.numpy as jnp
+
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    cost = jax.jit(trainer._update).lower(state, jax.ShapeDtypeStruct((2,), jnp.uint32)
+                                          ).cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost["flops"])
+
+
 def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None,
           encoder_dtype="float32", batch_size=None, seeds=1, n_step=3, profile_dir=None):
     cfg, _ = resolve(TrainConfig(
@@ -69,6 +83,11 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
                compile_chunk_s=t_compile, init_s=t_init, critic_loss_finite=bool(np.isfinite(loss)),
                devices=devices or 1, encoder_dtype=encoder_dtype,
                device=jax.devices()[0].device_kind)
+    # what the learner's rate means in arithmetic: FLOPs per update x updates/s, all seeds
+    flops = update_flops(trainer)
+    row["update_gflop"] = flops / 1e9
+    row["gflop_per_gradient_sample"] = flops / 1e9 / cfg.batch_size
+    row["learner_tflop_per_s"] = flops * row["updates_per_s"] * seeds / 1e12
     # acting latency at batch 1: encoder, policy, monitor, shield (as deployed)
     one = (lambda x: x[0, :1]) if seeds > 1 else (lambda x: x[:1])  # noqa: E731
     first = (lambda x: x[0]) if seeds > 1 else (lambda x: x)  # noqa: E731
@@ -177,14 +196,14 @@ def main(argv=None):
                                 with open(args.json, "w") as f:
                                     json.dump(rows, f, indent=1)
     print("\n| algo | envs | HxW | encoder | seeds | batch | updates/iter | env steps/s "
-          "| updates/s | gradient samples/s | compile (s) | act latency |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| updates/s | gradient samples/s | learner TFLOP/s | compile (s) | act latency |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['algo']} | {r['num_envs']} | {r['height']}x{r['width']} | "
               f"{r['encoder_dtype']} | {r['seeds']} | {r['batch_size']} | "
               f"{r['updates_per_iteration']} | "
               f"{r['env_steps_per_s']:,.0f} | {r['updates_per_s']:,.0f} | "
-              f"{r['gradient_samples_per_s']:,.0f} | "
+              f"{r['gradient_samples_per_s']:,.0f} | {r['learner_tflop_per_s']:.1f} | "
               f"{r['compile_chunk_s']:.0f} | {r['act_latency_ms']:.2f} ms |")
     print(f"device: {rows[0]['device']}")
     from experiments.profiling import print_profile
