@@ -104,7 +104,7 @@ def _sphere_at(radius, o, d, zc):
 
 def _capsule(size, o, d):
     """Capsules along their local z; o (G,) per axis, d (R, G) or (R, 1) per axis."""
-    r, h = size[:, 0], size[:, 1]
+    r, h = size[..., 0], size[..., 1]
     a = d[0] * d[0] + d[1] * d[1]
     b = o[0] * d[0] + o[1] * d[1]
     c = o[0] * o[0] + o[1] * o[1] - r * r
@@ -119,7 +119,7 @@ def _capsule(size, o, d):
 
 
 def _sphere(size, o, d):
-    return _sphere_at(size[:, 0], o, d, 0.0)
+    return _sphere_at(size[..., 0], o, d, 0.0)
 
 
 def _plane(size, o, d):
@@ -334,9 +334,10 @@ class CulledCaster:
     azimuth interval and a static horizontal reach. Per frame, every upright box whose bounding
     circle's angular interval (seen from the camera) overlaps a cell's, and whose nearest point
     is within the cell's reach, is a candidate for that cell; each cell tests its `candidates`
-    nearest candidates only (`lax.top_k`), instead of every box. Planes, capsules, spheres,
-    tilted geoms and boxes wider than `max_radius` (walls) are tested against every ray, as
-    `RayCaster` does.
+    nearest candidates only (`lax.top_k`), instead of every box. Upright capsules (the
+    pedestrians, plants) form a second pool, of which each cell tests its `capsule_candidates`
+    nearest. Planes, spheres, tilted geoms and boxes wider than `max_radius` (walls) are tested
+    against every ray, as `RayCaster` does.
 
     A cell with more candidates than `candidates` drops the farthest ones; `overflow` counts
     such cells, and the exactness test against `mujoco.mj_ray` bounds what they cost (the
@@ -351,7 +352,7 @@ class CulledCaster:
 
     def __init__(self, model: mujoco.MjModel, geom_ids, dirs: np.ndarray, origin_z: float,
                  rays_per_cell: int = 32, elevation_bands: int = 8, candidates: int = 8,
-                 max_radius: float = 1.5, selection: str = "top_k"):
+                 max_radius: float = 1.5, selection: str = "top_k", capsule_candidates: int = 2):
         if selection not in SELECTIONS:
             raise ValueError(f"selection={selection!r} is invalid; allowed: "
                              f"{', '.join(SELECTIONS)}")
@@ -362,17 +363,25 @@ class CulledCaster:
         radius = np.hypot(size[:, 0], size[:, 1])
         box = model.geom_type[geom_ids] == GEOM_BOX
         culled = box & upright & (radius <= max_radius)
+        capsule = ((model.geom_type[geom_ids] == GEOM_CAPSULE) & upright
+                   & (size[:, 0] <= max_radius))
         self.culled_ids = geom_ids[culled]
-        rest = geom_ids[~culled]
+        self.capsule_ids = geom_ids[capsule]
+        rest = geom_ids[~culled & ~capsule]
         self.rest = RayCaster(model, rest) if rest.size else None
         self.candidates = int(min(candidates, max(1, self.culled_ids.size)))
+        self.capsule_candidates = int(min(capsule_candidates, self.capsule_ids.size))
         self._size = jnp.asarray(size[culled]) if culled.any() else None
         self._radius = np.asarray(radius[culled], np.float32)
+        self._capsule_size = np.asarray(size[capsule], np.float32)
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
-        zc = data.geom_xpos[self.culled_ids, 2] if culled.any() else np.zeros(0)
-        top = float(np.max(zc + size[culled, 2])) if culled.any() else origin_z
-        bottom = float(np.min(zc - size[culled, 2])) if culled.any() else origin_z
+        # the vertical extent of everything culled: box half heights, capsule half length + r
+        zc = np.concatenate([data.geom_xpos[self.culled_ids, 2],
+                             data.geom_xpos[self.capsule_ids, 2]])
+        half = np.concatenate([size[culled, 2], size[capsule, 1] + size[capsule, 0]])
+        top = float(np.max(zc + half)) if zc.size else origin_z
+        bottom = float(np.min(zc - half)) if zc.size else origin_z
 
         dirs = np.asarray(dirs, np.float32)
         r = dirs.shape[0]
@@ -417,13 +426,16 @@ class CulledCaster:
                                      0.0).astype(np.float32)
         self.cell_dirs = cell_dirs
 
-    def _candidates(self, xpos, origin, yaw):
-        """(cells, K) culled-geom indices (into culled_ids), their validity, and the overflow
-        count (cells with more candidates than K)."""
-        c = xpos[self.culled_ids]
+    def _candidates(self, xpos, origin, yaw, ids=None, radius=None, k=None):
+        """(cells, k) indices into the pool `ids` (default: the culled boxes, culled_ids, their
+        bounding radii and K = candidates), their validity, and the overflow count (cells with
+        more candidates than k)."""
+        if ids is None:
+            ids, radius, k = self.culled_ids, self._radius, self.candidates
+        c = xpos[ids]
         rx, ry = c[:, 0] - origin[0], c[:, 1] - origin[1]
         dist = jnp.sqrt(rx * rx + ry * ry)
-        rad = jnp.asarray(self._radius)
+        rad = jnp.asarray(radius)
         phi = jnp.arctan2(ry, rx) - yaw
         width = jnp.where(dist > rad, jnp.arcsin(jnp.minimum(rad / jnp.maximum(dist, 1e-9), 1.0)),
                           np.float32(np.pi))
@@ -434,11 +446,11 @@ class CulledCaster:
                & (near[None, :] <= jnp.asarray(self.cell_reach)[:, None]))
         key = jnp.where(hit, near[None, :], INF)
         if self.selection == "top_k":
-            neg, idx = jax.lax.top_k(-key, self.candidates)
+            neg, idx = jax.lax.top_k(-key, k)
             nearest = -neg
         else:
-            nearest, idx = _k_smallest(key, self.candidates)
-        overflow = jnp.sum(jnp.sum(hit, axis=1) > self.candidates)
+            nearest, idx = _k_smallest(key, k)
+        overflow = jnp.sum(jnp.sum(hit, axis=1) > k)
         return idx, jnp.isfinite(nearest), overflow
 
     def distance(self, xpos, xmat, origin, yaw) -> tuple[jax.Array, jax.Array]:
@@ -474,6 +486,22 @@ class CulledCaster:
                  dy[..., None] * rc[:, None] - dx[..., None] * rs[:, None], dz[..., None]]
             t = jnp.where(valid[:, None, :], _slab(size[:, None], o, d), INF)  # (C, n, K)
             best_t, best_id = _min_with_index(t, ids[:, None, :])
+        if self.capsule_candidates:
+            # upright capsules: symmetric about their vertical axis, world x, y serve as local
+            idx, valid, over = self._candidates(
+                xpos, origin, yaw, self.capsule_ids, self._capsule_size[:, 0],
+                self.capsule_candidates)
+            overflow = overflow + over
+            ids = jnp.asarray(self.capsule_ids)[idx]  # (C, Kc)
+            rel = origin - xpos[ids]
+            o = [rel[..., i][:, None, :] for i in range(3)]  # (C, 1, Kc)
+            d = [dx[..., None], dy[..., None], dz[..., None]]
+            size = jnp.asarray(self._capsule_size)[idx][:, None]  # (C, 1, Kc, 3)
+            t = jnp.where(valid[:, None, :], _capsule(size, o, d), INF)  # (C, n, Kc)
+            cap_t, cap_id = _min_with_index(t, ids[:, None, :])
+            closer = cap_t < best_t
+            best_t = jnp.where(closer, cap_t, best_t)
+            best_id = jnp.where(closer, cap_id, best_id)
         flat_t, flat_id = best_t.reshape(-1), best_id.reshape(-1)
         if self.rest is not None:
             world = jnp.stack([dx, dy, jnp.broadcast_to(dz, dx.shape)], -1).reshape(-1, 3)

@@ -91,9 +91,13 @@ def test_culled_camera_matches_mj_ray(scene):
     cam, geo, model = env.camera, env.geometry, env.mj_model
     assert cam.culled is not None and cam.culled.culled_ids.size > 0
     data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
     rng = np.random.default_rng(1)
     free = geo.free_points(0.47)
+    if model.nmocap:  # the movers (capsules, culled in their own pool) anywhere, even in a crowd
+        data.mocap_pos[:, :2] = free[rng.integers(0, len(free), model.nmocap)]
+        data.mocap_pos[: model.nmocap // 2, :2] = data.mocap_pos[0, :2] + rng.uniform(
+            -0.6, 0.6, (model.nmocap // 2, 2))
+    mujoco.mj_forward(model, data)
     n = 12
     xy = free[rng.integers(0, len(free), n)]
     yaw = rng.uniform(-np.pi, np.pi, n).astype(np.float32)
