@@ -334,10 +334,13 @@ class CulledCaster:
     azimuth interval and a static horizontal reach. Per frame, every upright box whose bounding
     circle's angular interval (seen from the camera) overlaps a cell's, and whose nearest point
     is within the cell's reach, is a candidate for that cell; each cell tests its `candidates`
-    nearest candidates only (`lax.top_k`), instead of every box. Upright capsules (the
-    pedestrians, plants) form a second pool, of which each cell tests its `capsule_candidates`
-    nearest. Planes, spheres, tilted geoms and boxes wider than `max_radius` (walls) are tested
-    against every ray, as `RayCaster` does.
+    nearest candidates only (`lax.top_k`), instead of every box. Planes, capsules, spheres,
+    tilted geoms and boxes wider than `max_radius` (walls) are tested against every ray, as
+    `RayCaster` does. With `capsule_candidates` > 0, upright capsules (the pedestrians, plants)
+    form a second pool of which each cell tests that many nearest: on the CPU 1.6x faster
+    distances in the canteen (7 capsules), but on an H100 the default camera was 1.5x slower
+    with it (canteen 65k against 98k frames/s, office 54k against 76k; BENCHMARKS.md, session
+    7), so it is off by default.
 
     A cell with more candidates than `candidates` drops the farthest ones; `overflow` counts
     such cells, and the exactness test against `mujoco.mj_ray` bounds what they cost (the
@@ -352,10 +355,13 @@ class CulledCaster:
 
     def __init__(self, model: mujoco.MjModel, geom_ids, dirs: np.ndarray, origin_z: float,
                  rays_per_cell: int = 32, elevation_bands: int = 8, candidates: int = 8,
-                 max_radius: float = 1.5, selection: str = "top_k", capsule_candidates: int = 2):
+                 max_radius: float = 1.5, selection: str = "top_k", capsule_candidates: int = 0):
         if selection not in SELECTIONS:
             raise ValueError(f"selection={selection!r} is invalid; allowed: "
                              f"{', '.join(SELECTIONS)}")
+        if not isinstance(capsule_candidates, int) or capsule_candidates < 0:
+            raise ValueError(f"capsule_candidates={capsule_candidates!r} is invalid; allowed: "
+                             "an integer >= 0 (0: capsules tested against every ray)")
         self.selection = selection
         geom_ids = np.asarray(sorted(set(int(g) for g in geom_ids)), np.int32)
         upright = _upright_geoms(model, geom_ids)
@@ -364,7 +370,7 @@ class CulledCaster:
         box = model.geom_type[geom_ids] == GEOM_BOX
         culled = box & upright & (radius <= max_radius)
         capsule = ((model.geom_type[geom_ids] == GEOM_CAPSULE) & upright
-                   & (size[:, 0] <= max_radius))
+                   & (size[:, 0] <= max_radius) & (capsule_candidates > 0))
         self.culled_ids = geom_ids[culled]
         self.capsule_ids = geom_ids[capsule]
         rest = geom_ids[~culled & ~capsule]

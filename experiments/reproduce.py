@@ -676,6 +676,10 @@ def reproduce(plan: Plan, log=print) -> dict:
             "Mean (std over seeds); [paper] beside ours where the paper has the method. CT: "
             "seconds per 200-decision episode at batch 1 on this machine (no std: one "
             "measurement).\n\n")
+    if records:  # the budget each learner reached (a --time-limit-s may stop one early)
+        head += "Training, env steps per seed (training loop time): " + ", ".join(
+            f"{a} {r['final_step']:,} ({r['train_loop_s']:.0f} s)" for a, r in records.items()
+            if r.get("final_step") is not None) + ".\n\n"
     maze_tables = {a: summarize(rows, METRICS[:4]) for a, rows in maze.items()}
     text = (head + markdown(tables, METRICS, paper)
             + f"\n## Maze zero-shot ({plan.maze_episodes} episodes per level and seed)\n\n"

@@ -167,3 +167,38 @@ def test_k_smallest_matches_a_sort_and_the_selection_is_checked():
     with pytest.raises(ValueError, match="selection='sort' is invalid; allowed: top_k, min_passes"):
         CulledCaster(model, [0], np.asarray([[1.0, 0.0, 0.0]], np.float32), 0.3,
                      selection="sort")
+
+
+def test_culled_capsule_pool_matches_the_reference_in_a_crowd():
+    """`CulledCaster(capsule_candidates=2)` (the pedestrians culled per cell, off by default)
+    against the brute-force caster in the canteen with its movers crowded together: the same
+    geom on >= 99.5 % of rays and the same distance there; a negative count is refused."""
+    from envs.camera import rotate_yaw
+
+    env = envs.make("canteen", image_height=64, image_width=80)
+    cam, model = env.camera, env.mj_model
+    pooled = CulledCaster(model, cam.caster.geom_ids, cam.directions,
+                          float(env.camera_offset[2]), capsule_candidates=2)
+    assert pooled.capsule_ids.size == 7 and cam.culled.capsule_ids.size == 0
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(5)
+    free = env.geometry.free_points(0.47)
+    centre = free[rng.integers(0, len(free))]
+    data.mocap_pos[:, :2] = centre + rng.uniform(-0.8, 0.8, (model.nmocap, 2))
+    mujoco.mj_forward(model, data)
+    xy = centre + rng.uniform(-1.5, 1.5, (6, 2))
+    origins = np.concatenate([xy, np.full((6, 1), float(env.camera_offset[2]))], 1)
+    origins = origins.astype(np.float32)
+    yaw = np.arctan2(centre[1] - xy[:, 1], centre[0] - xy[:, 0]).astype(np.float32)  # facing it
+    xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
+    t, g = map(np.asarray, jax.jit(jax.vmap(lambda o, y: pooled.distance(xpos, xmat, o, y)))(
+        origins, yaw))
+    rt, rg = map(np.asarray, jax.jit(jax.vmap(lambda o, y: cam.caster.distance(
+        xpos, xmat, o, rotate_yaw(jnp.asarray(cam.directions), y))))(origins, yaw))
+    capsules = np.isin(rg, pooled.capsule_ids)
+    assert capsules.mean() > 0.05  # the crowd is in view
+    assert np.mean(g == rg) >= 0.995
+    same = (g == rg) & np.isfinite(rt)
+    np.testing.assert_allclose(t[same], rt[same], atol=1e-3)
+    with pytest.raises(ValueError, match="capsule_candidates=-1"):
+        CulledCaster(model, cam.caster.geom_ids, cam.directions, 0.3, capsule_candidates=-1)
