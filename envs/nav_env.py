@@ -25,7 +25,7 @@ regime and its bias and std intervals), which is what an integrity monitor may r
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional
+from typing import Any, Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -78,9 +78,14 @@ class EnvConfig:
     """Fisheye field of view across the image width, degrees (paper: 210)."""
     render: bool = True
     """Render the camera. False drops "image" from the observation (physics-only runs)."""
-    camera_culling: bool = True
-    """Render with per-frame culling of the upright boxes (envs.raycast.CulledCaster); False
-    tests every ray against every geom (the reference path)."""
+    camera_culling: Union[bool, str] = "auto"
+    """True: render with per-frame culling of the upright boxes (envs.raycast.CulledCaster);
+    False: every ray against every geom (the reference path, exact by construction); "auto" (the
+    default): culling on a CPU backend, the reference path on an accelerator. Measured on the
+    office at 128 x 160: culling is 2.4x faster on 2 CPU cores (307 against 128 frames/s at 64
+    envs) but 1.5x slower on one H100 (76k against 115k frames/s at 4,096 envs), where the
+    brute-force loop is one fused kernel and the culled one a sort, gathers and a permutation
+    (BENCHMARKS.md, issue 12)."""
     goal_marker: bool = True
     """Draw the goal as a visible green post, so that vision can correct biased odometry."""
     pixel_noise_std: float = 3.0
@@ -147,9 +152,10 @@ class EnvConfig:
             need(getattr(self, f) >= 0, f, ">= 0")
         need(self.min_start_goal_distance is None or self.min_start_goal_distance >= 0,
              "min_start_goal_distance", "None or >= 0")
-        for f in ("render", "camera_culling", "goal_marker", "random_bias_sign",
-                  "physics_contacts"):
+        for f in ("render", "goal_marker", "random_bias_sign", "physics_contacts"):
             need(isinstance(getattr(self, f), bool), f, "True or False")
+        need(isinstance(self.camera_culling, bool) or self.camera_culling == "auto",
+             "camera_culling", 'True, False or "auto"')
 
 
 @struct.dataclass
@@ -253,7 +259,9 @@ class NavEnv:
             camera_geoms = np.setdiff1d(camera_geoms, geo.goal_geoms)
         self.camera = (FisheyeCamera(model, camera_geoms, config.image_height, config.image_width,
                                      config.fov_deg, mount_height=float(self.camera_offset[2]),
-                                     culling=config.camera_culling)
+                                     culling=(jax.default_backend() == "cpu"
+                                              if config.camera_culling == "auto"
+                                              else config.camera_culling))
                        if config.render else None)
         self.rangefinder = Rangefinder(model, geo.obstacle_geoms, config.num_range_rays,
                                        config.range_max, half_length, half_width)

@@ -73,7 +73,7 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
 
     env = envs.make(scene, image_height=height, image_width=width, camera_culling=False)
     cam, off = env.camera, env.camera_offset
-    culled = envs.make(scene, image_height=height, image_width=width).camera
+    culled = envs.make(scene, image_height=height, image_width=width, camera_culling=True).camera
     data = jax.jit(env.reset)(jax.random.PRNGKey(0)).data  # the scene's geoms (movers at start)
     xpos, xmat = data.geom_xpos, data.geom_xmat
     p = poses(env, n)
