@@ -65,9 +65,12 @@ repro)
   # REPRO_STEPS env steps per seed (default 16k, as much as ~5 minutes of a shared card holds),
   # then a GIF of its eirm agent. Programs compiled by the workers are reused by the report's
   # computing-time and Fig. 8 stages through JAX's persistent compilation cache.
+  # Session 7 on one H100: the workers took 427 s with a 300-s training box (the learners
+  # stopped at 9.6-12.8k steps), the report 57 s more; a budget that learns needs one or two
+  # methods a call (REPRO_ALGOS, REPRO_JOBS, REPRO_STEPS=100000, .repro/repro carried back).
   export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-  REPRO_STEPS=${REPRO_STEPS:-16000} REPRO_TRAIN_S=${REPRO_TRAIN_S:-300} \
-    REPRO_TIMEOUT_S=${REPRO_TIMEOUT_S:-490} reproduce "${REPRO_ALGOS:-sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm}" \
+  REPRO_STEPS=${REPRO_STEPS:-16000} REPRO_TRAIN_S=${REPRO_TRAIN_S:-280} \
+    REPRO_TIMEOUT_S=${REPRO_TIMEOUT_S:-500} reproduce "${REPRO_ALGOS:-sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm}" \
     "${REPRO_JOBS:-6}" > "$OUT/log.txt" 2>&1
   timeout 60 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
     --noise level0 --episodes 8 --video "$OUT/eirm_office.gif" --video-episodes 2 \
