@@ -72,9 +72,10 @@ repro)
   REPRO_STEPS=${REPRO_STEPS:-16000} REPRO_TRAIN_S=${REPRO_TRAIN_S:-280} \
     REPRO_TIMEOUT_S=${REPRO_TIMEOUT_S:-500} reproduce "${REPRO_ALGOS:-sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm}" \
     "${REPRO_JOBS:-6}" > "$OUT/log.txt" 2>&1
-  timeout 60 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
-    --noise level0 --episodes 8 --video "$OUT/eirm_office.gif" --video-episodes 2 \
-    --video-stride 2 >> "$OUT/log.txt" 2>&1
+  # (session 7: 60 s did not finish two episodes at stride 2; one at stride 4 draws a quarter)
+  timeout 75 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
+    --noise level0 --episodes 8 --video "$OUT/eirm_office.gif" --video-episodes 1 \
+    --video-stride 4 >> "$OUT/log.txt" 2>&1
   ;;
 repro_a)
   reproduce sac,sac_lag,mbpo,mpc_cbf 4 > "$OUT/log.txt" 2>&1
