@@ -226,7 +226,7 @@ def train(plan: Plan, algo: str, log) -> dict:
     record = {"algo": algo, "out": str(d), "total_s": summary["total_s"],
               "train_loop_s": summary["train_loop_s"], "chunks": summary["chunks"],
               "final_step": summary["final_eval"][0]["step"] if summary["final_eval"] else None,
-              "resumed": resume}
+              "resumed": resume, "device": _device()}  # where it trained
     from eirm_jax.checkpoint import write_text_atomic
 
     write_text_atomic(marker, json.dumps(record, indent=1))
@@ -289,8 +289,23 @@ def computing_time(plan: Plan, algo: str) -> float:
         return json.loads(f.read_text())["ct_s"]
     f.parent.mkdir(parents=True, exist_ok=True)
     ct = _measure_ct(plan, algo)
-    write_text_atomic(f, json.dumps({"ct_s": ct}))
+    write_text_atomic(f, json.dumps({"ct_s": ct, "device": _device()}))
     return ct
+
+
+def _device() -> str:
+    import jax
+
+    return jax.devices()[0].device_kind
+
+
+def _ct_devices(plan: Plan, algos) -> dict:
+    """Where each method's CT was measured (ct.json; None for one written before it said)."""
+    out = {}
+    for a in algos:
+        f = plan.out / "runs" / f"{plan.scene}_{a}" / "ct.json"
+        out[a] = json.loads(f.read_text()).get("device") if f.is_file() else None
+    return out
 
 
 def _measure_ct(plan: Plan, algo: str) -> float:
@@ -694,7 +709,10 @@ def reproduce(plan: Plan, log=print) -> dict:
 
     summary = {"scene": plan.scene, "seeds": list(plan.seeds), "algos": list(plan.algos),
                "ablations": list(plan.ablations), "smoke": plan.smoke, "jobs": plan.jobs,
+               # the machine that assembled this report; each run's record says where it
+               # trained, ct_devices where each CT was measured
                "device": jax.devices()[0].device_kind, "wall_s": time.perf_counter() - t0,
+               "ct_devices": _ct_devices(plan, ct),
                "runs": records, "table4": tables, "maze": maze_tables, "ct_s": ct,
                "ablation_reward_ratios": ratios}
     write_text_atomic(plan.out / "summary.json", json.dumps(summary, indent=1))

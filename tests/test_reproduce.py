@@ -25,6 +25,7 @@ def test_reproduce_smoke_trains_resumes_tests_and_reuses(tmp_path):
     assert {a: r["final_step"] for a, r in summary["runs"].items()} == {"eirm": steps,
                                                                         "sac": steps}
     assert not summary["runs"]["eirm"]["resumed"]
+    assert summary["runs"]["eirm"]["device"] == summary["device"] == summary["ct_devices"]["eirm"]
     table = (out / "table4.md").read_text()
     for method in ("eirm", "mpc_cbf", "sac"):
         for level in ("level0", "level1", "level2"):
