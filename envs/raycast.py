@@ -181,6 +181,26 @@ def _upright_geoms(model: mujoco.MjModel, geom_ids: np.ndarray) -> np.ndarray:
     return fixed & (np.abs(zz) > 1.0 - 1e-6)
 
 
+def _local_normal(local, size, gtype):
+    """Unit outward normal, in the geom frame, at geom-frame points `local` (three (R,) arrays)
+    on geoms of half sizes `size` (three (R,) arrays) and types `gtype` (R,): a box's face whose
+    normalised coordinate is largest, a capsule's away from its axis segment, a sphere's from
+    its centre, a plane's +z."""
+    rel_n = [jnp.abs(local[i]) / jnp.maximum(size[i], _EPS) for i in range(3)]
+    ax0 = (rel_n[0] >= rel_n[1]) & (rel_n[0] >= rel_n[2])
+    ax1 = ~ax0 & (rel_n[1] >= rel_n[2])
+    ax2 = ~ax0 & ~ax1
+    n_box = [jnp.where(a, jnp.sign(local[i]), 0.0) for i, a in enumerate((ax0, ax1, ax2))]
+    zc = jnp.clip(local[2], -size[1], size[1])
+    n_cap = [local[0], local[1], local[2] - zc]
+    is_box, is_cap = gtype == GEOM_BOX, gtype == GEOM_CAPSULE
+    is_sph = gtype == GEOM_SPHERE
+    n = [jnp.where(is_box, n_box[i], jnp.where(is_cap, n_cap[i], jnp.where(
+        is_sph, local[i], 1.0 if i == 2 else 0.0))) for i in range(3)]
+    norm = jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), _EPS)
+    return [x / norm for x in n]
+
+
 class RayCaster:
     """Casts rays from one origin against a fixed subset of a model's geoms.
 
@@ -266,22 +286,7 @@ class RayCaster:
         rel = [points[:, j] - p[:, j] for j in range(3)]
         local = [rel[0] * m[:, i] + rel[1] * m[:, 3 + i] + rel[2] * m[:, 6 + i] for i in range(3)]
         size = jnp.asarray(self._size)[g]
-        gtype = jnp.asarray(self._type)[g]
-        # box: the face whose normalised coordinate is largest
-        rel_n = [jnp.abs(local[i]) / jnp.maximum(size[:, i], _EPS) for i in range(3)]
-        ax0 = (rel_n[0] >= rel_n[1]) & (rel_n[0] >= rel_n[2])
-        ax1 = ~ax0 & (rel_n[1] >= rel_n[2])
-        ax2 = ~ax0 & ~ax1
-        n_box = [jnp.where(a, jnp.sign(local[i]), 0.0) for i, a in enumerate((ax0, ax1, ax2))]
-        # capsule: away from the nearest point of the axis segment; sphere: from the centre
-        zc = jnp.clip(local[2], -size[:, 1], size[:, 1])
-        n_cap = [local[0], local[1], local[2] - zc]
-        is_box, is_cap = gtype == GEOM_BOX, gtype == GEOM_CAPSULE
-        is_sph = gtype == GEOM_SPHERE
-        n = [jnp.where(is_box, n_box[i], jnp.where(is_cap, n_cap[i], jnp.where(
-            is_sph, local[i], 1.0 if i == 2 else 0.0))) for i in range(3)]
-        norm = jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), _EPS)
-        n = [x / norm for x in n]
+        n = _local_normal(local, [size[:, i] for i in range(3)], jnp.asarray(self._type)[g])
         world = [m[:, 3 * j] * n[0] + m[:, 3 * j + 1] * n[1] + m[:, 3 * j + 2] * n[2]
                  for j in range(3)]
         return jnp.where((geom >= 0)[:, None], jnp.stack(world, -1), 0.0)
@@ -296,23 +301,8 @@ class RayCaster:
         row = table[jnp.maximum(geom, 0)]  # (R, 9)
         c, s = row[:, 3], row[:, 4]
         rx, ry, rz = (points[:, j] - row[:, j] for j in range(3))
-        lx, ly = rx * c + ry * s, ry * c - rx * s  # world -> geom frame
-        size = [row[:, 5], row[:, 6], row[:, 7]]
-        gtype = row[:, 8]
-        local = [lx, ly, rz]
-        rel_n = [jnp.abs(local[i]) / jnp.maximum(size[i], _EPS) for i in range(3)]
-        ax0 = (rel_n[0] >= rel_n[1]) & (rel_n[0] >= rel_n[2])
-        ax1 = ~ax0 & (rel_n[1] >= rel_n[2])
-        ax2 = ~ax0 & ~ax1
-        n_box = [jnp.where(a, jnp.sign(local[i]), 0.0) for i, a in enumerate((ax0, ax1, ax2))]
-        zc = jnp.clip(rz, -size[1], size[1])
-        n_cap = [lx, ly, rz - zc]
-        is_box, is_cap = gtype == GEOM_BOX, gtype == GEOM_CAPSULE
-        is_sph = gtype == GEOM_SPHERE
-        n = [jnp.where(is_box, n_box[i], jnp.where(is_cap, n_cap[i], jnp.where(
-            is_sph, local[i], 1.0 if i == 2 else 0.0))) for i in range(3)]
-        norm = jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), _EPS)
-        nx, ny, nz = (x / norm for x in n)
+        local = [rx * c + ry * s, ry * c - rx * s, rz]  # world -> geom frame
+        nx, ny, nz = _local_normal(local, [row[:, 5], row[:, 6], row[:, 7]], row[:, 8])
         world = [nx * c - ny * s, nx * s + ny * c, nz]  # geom -> world frame
         return jnp.where((geom >= 0)[:, None], jnp.stack(world, -1), 0.0)
 

@@ -8,8 +8,9 @@ Per (scene, size, envs): `frames` runs `--steps` frames per env inside one jitte
 each frame from a new heading (so XLA cannot hoist the work) and written out (uint8 images,
 float32 distances), from random free poses of the scene; "camera" is `FisheyeCamera.render` on
 the reference path (`RayCaster`, every ray against every geom, plus colour and shading),
-"caster" its distances alone (`RayCaster.distance`), "camera_culled" the default camera
-(`envs.raycast.CulledCaster`: per-frame culling of the upright boxes), "culled_caster" its
+"caster" its distances alone (`RayCaster.distance`), "camera_culled" the culled camera
+(`envs.raycast.CulledCaster`: per-frame culling of the upright boxes; the env's default on a
+CPU, while on an accelerator it renders on the reference path), "culled_caster" its
 distances alone, "culled_caster_min_passes" the same with each cell's candidates chosen by k
 min passes instead of `lax.top_k`, "mjx.ray" `mjx.ray`
 vmapped over the same rays and envs against the whole model with the robot's body excluded (MJX

@@ -17,9 +17,12 @@ per 200-decision episode) is 200 x the batch-1 latency of the deployed act funct
 
 With --jobs N, up to N methods train and test at once, each in its own process on the same
 accelerator (an equal share of its memory each, XLA_PYTHON_CLIENT_MEM_FRACTION = 0.9 / N unless
-set): the learner of one method is latency-bound at the paper's batch, so several fill a GPU
-that one leaves idle. Each process's log is DIR/runs/<scene>_<algo>/reproduce.log. The computing
-times are then measured one method at a time, on an otherwise idle device.
+set), so that one call holds every method and their start-ups and compilations overlap. It does
+not multiply the card's training rate: on one H100 (session 7) the five 3-seed learners at once
+made 57.6k env steps a seed in all in about 6 minutes of training, where one 3-seed eirm program
+alone makes about 240 a second (an H100, session 5's canteen run). Each process's log is
+DIR/runs/<scene>_<algo>/reproduce.log. The computing times are then measured one method at a
+time, on an otherwise idle device.
 
 DIR receives: table4.md, fig5_training.png, fig6_pl_al.png, fig7_maze.png,
 fig8_trajectories.png, fig9_ablation.png (with --ablations) and summary.json.
@@ -625,9 +628,9 @@ def _schedule(plan, queue, running, failed, env, root, log) -> None:
             d = plan.out / "runs" / f"{plan.scene}_{algo}"
             d.mkdir(parents=True, exist_ok=True)
             cmd = worker_command(plan, algo)
-            with open(d / "reproduce.log", "a") as f:
-                f.write("$ " + shlex.join(cmd) + "\n")
             f = open(d / "reproduce.log", "a")
+            f.write("$ " + shlex.join(cmd) + "\n")
+            f.flush()  # before the worker's own output
             running[algo] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env,
                                               cwd=root), f, time.perf_counter())
             log(f"{algo}: worker started ({d / 'reproduce.log'})")
@@ -705,13 +708,11 @@ def reproduce(plan: Plan, log=print) -> dict:
     fig7(plan, maze, plan.out / "fig7_maze.png")
     fig8(plan, plan.out / "fig8_trajectories.png")
     ratios = fig9(plan, plan.out / "fig9_ablation.png") if plan.ablations else None
-    import jax
-
     summary = {"scene": plan.scene, "seeds": list(plan.seeds), "algos": list(plan.algos),
                "ablations": list(plan.ablations), "smoke": plan.smoke, "jobs": plan.jobs,
                # the machine that assembled this report; each run's record says where it
                # trained, ct_devices where each CT was measured
-               "device": jax.devices()[0].device_kind, "wall_s": time.perf_counter() - t0,
+               "device": _device(), "wall_s": time.perf_counter() - t0,
                "ct_devices": _ct_devices(plan, ct),
                "runs": records, "table4": tables, "maze": maze_tables, "ct_s": ct,
                "ablation_reward_ratios": ratios}
