@@ -91,8 +91,12 @@ def main(argv=None) -> int:
                     help="where the tarball goes (default OUT.tar.gz); with --out outside the "
                          "folder that comes home, only the pack and --video files travel")
     ap.add_argument("--video", default=None,
-                    help="folder for a GIF of 2 level-0 test episodes of each finished run "
+                    help="folder for a GIF of level-0 test episodes of each finished run "
                          "(eirm_jax.evaluate --video), made after the maze tests")
+    ap.add_argument("--video-episodes", type=int, default=1,
+                    help="episodes in each GIF (session 7: one at stride 4 took about a minute "
+                         "on an H100)")
+    ap.add_argument("--video-stride", type=int, default=4, help="every k-th step is a frame")
     ap.add_argument("--video-deadline-s", type=float, default=None,
                     help="when the video jobs are stopped (default: maze deadline + 60)")
     args = ap.parse_args(argv)
@@ -118,8 +122,9 @@ def main(argv=None) -> int:
         video_dir = pathlib.Path(args.video)
         video_dir.mkdir(parents=True, exist_ok=True)
         videos = {name: [sys.executable, "-m", "eirm_jax.evaluate", "--run", str(out / name),
-                         "--noise", "level0", "--episodes", "2", "--video-episodes", "2",
-                         "--video-stride", "3", "--video", str(video_dir / f"{name}.gif"),
+                         "--noise", "level0", "--episodes", str(max(2, args.video_episodes)),
+                         "--video-episodes", str(args.video_episodes),
+                         "--video-stride", str(args.video_stride), "--video", str(video_dir / f"{name}.gif"),
                          "--out", str(out / name / "video_test.jsonl")]
                   for name, code in codes.items() if code == 0}
         launch(videos, out, target, env, args.video_deadline_s

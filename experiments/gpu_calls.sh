@@ -96,8 +96,12 @@ canteen)
   ;;
 multiscene)
   # the zero-shot test in both mazes (maze_forward: session 6's variant, nearer the paper's)
-  train_eirm "--deadline-s 530 --maze-deadline-s 590 --maze-episodes 20 --maze-scenes maze,maze_forward" \
-    "--scene office,canteen --eval-episodes 50 --time-limit-s 400"
+  # TRAIN_S (default 370) of training, then the office/canteen test, the mazes and a GIF, all
+  # inside one call's 600 s
+  T=${TRAIN_S:-370}
+  train_eirm "--deadline-s $((T + 110)) --maze-deadline-s $((T + 165)) --video-deadline-s $((T + 215))
+              --maze-episodes 20 --maze-scenes maze,maze_forward" \
+    "--scene office,canteen --eval-episodes 50 --time-limit-s $T"
   ;;
 mbpo)
   # mbpo at MBPO's mix (half of each batch synthetic) and at the mix the CPU preset measured
