@@ -50,28 +50,50 @@ def rotate_yaw(vectors: jax.Array, yaw: jax.Array) -> jax.Array:
     return jnp.stack([c * x - s * y, s * x + c * y, z], axis=-1)
 
 
+CAMERA_METHODS = ("reference", "culled", "fused")
+"""How `FisheyeCamera` renders: "reference" (`RayCaster`: every ray against every geom, then the
+shading, in XLA), "culled" (`CulledCaster`: per-frame culling of the upright boxes, then the same
+shading) and "fused" (`envs.fused_camera.FusedCamera`: the ray tests, the nearest hit and the
+shading of a block of pixels in one Pallas kernel; CUDA GPUs, or interpreted on the CPU)."""
+
+
 class FisheyeCamera:
     """Renders float RGB images in [0, 255] of the geoms `geom_ids` of `model`."""
 
     def __init__(self, model: mujoco.MjModel, geom_ids, height: int, width: int, fov_deg: float,
-                 mount_height: float | None = None, culling: bool = True):
-        """`mount_height`: the camera's fixed height over the floor, which the culling caster
-        (envs.raycast.CulledCaster) needs; without it, or with `culling=False`, every ray is
-        tested against every geom (RayCaster, the reference path), as are images of fewer than
-        `CulledCaster.MIN_RAYS` pixels, where brute force costs less."""
+                 mount_height: float | None = None, method: str = "reference",
+                 fused_block: int = 256):
+        """`method`: one of `CAMERA_METHODS`. "culled" needs `mount_height`, the camera's fixed
+        height over the floor; images of fewer than `CulledCaster.MIN_RAYS` pixels take the
+        reference path even then, since brute force costs less there. `fused_block`: pixels per
+        instance of the fused kernel."""
+        if method not in CAMERA_METHODS:
+            raise ValueError(f"method={method!r} is invalid; allowed: {', '.join(CAMERA_METHODS)}")
+        if method == "culled" and mount_height is None:
+            raise ValueError("method='culled' needs mount_height (the camera's height over the "
+                             "floor); allowed without it: reference, fused")
         self.height, self.width, self.fov_deg = int(height), int(width), float(fov_deg)
         self.caster = RayCaster(model, geom_ids)
         self.directions = fisheye_directions(self.height, self.width, self.fov_deg)
-        use = (culling and mount_height is not None
-               and self.directions.shape[0] >= CulledCaster.MIN_RAYS)
-        self.culled = (CulledCaster(model, geom_ids, self.directions, float(mount_height))
-                       if use else None)
         self.colours = np.asarray(model.geom_rgba[:, :3] * 255.0, np.float32)
         self.is_plane = np.asarray(model.geom_type == GEOM_PLANE)
+        use = method == "culled" and self.directions.shape[0] >= CulledCaster.MIN_RAYS
+        self.culled = (CulledCaster(model, geom_ids, self.directions, float(mount_height))
+                       if use else None)
+        self.fused = None
+        if method == "fused":
+            from envs.fused_camera import FusedCamera
+
+            self.fused = FusedCamera(model, geom_ids, self.directions, self.colours, BACKGROUND,
+                                     FLOOR_TILE, block=fused_block)
+        self.method = method if method != "culled" or use else "reference"
 
     def render(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array
                ) -> jax.Array:
         """One frame (H, W, 3) float32 from a camera at `position` (3,) heading `yaw`."""
+        if self.fused is not None:
+            return self.fused.render(xpos, xmat, position, yaw).reshape(
+                self.height, self.width, 3)
         dirs = rotate_yaw(jnp.asarray(self.directions), yaw)
         if self.culled is not None:  # the camera sits at its mount height: culling holds
             t, g = self.culled.distance(xpos, xmat, position, yaw)

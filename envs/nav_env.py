@@ -35,7 +35,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs import noise as noise_lib
-from envs.camera import FisheyeCamera
+from envs.camera import CAMERA_METHODS, FisheyeCamera
 from envs.errors import invalid
 from envs.movers import MoverState, Movers
 from envs.rangefinder import Rangefinder
@@ -78,14 +78,15 @@ class EnvConfig:
     """Fisheye field of view across the image width, degrees (paper: 210)."""
     render: bool = True
     """Render the camera. False drops "image" from the observation (physics-only runs)."""
-    camera_culling: Union[bool, str] = "auto"
-    """True: render with per-frame culling of the upright boxes (envs.raycast.CulledCaster);
-    False: every ray against every geom (the reference path, exact by construction); "auto" (the
-    default): culling on a CPU backend, the reference path on an accelerator. Measured on the
-    office at 128 x 160: culling is 2.4x faster on 2 CPU cores (307 against 128 frames/s at 64
-    envs) but 1.5x slower on one H100 (76k against 115k frames/s at 4,096 envs), where the
-    brute-force loop is one fused kernel and the culled one a sort, gathers and a permutation
-    (BENCHMARKS.md, issue 12)."""
+    camera_method: str = "auto"
+    """How the camera renders (envs.camera.CAMERA_METHODS): "reference" (every ray against every
+    geom, exact by construction), "culled" (per-frame culling of the upright boxes,
+    envs.raycast.CulledCaster), "fused" (ray tests and shading in one Pallas kernel per block of
+    pixels, envs.fused_camera; CUDA GPUs, interpreted on the CPU), or "auto" (the default): culled
+    on a CPU backend, where it is 2.4x faster than the reference (307 against 128 frames/s at 64
+    envs, 2 cores, office 128 x 160), and the reference path on an accelerator, where the culled
+    camera was 1.5x slower (76k against 115k frames/s at 4,096 envs on one H100; BENCHMARKS.md,
+    issue 12)."""
     goal_marker: bool = True
     """Draw the goal as a visible green post, so that vision can correct biased odometry."""
     pixel_noise_std: float = 3.0
@@ -154,8 +155,8 @@ class EnvConfig:
              "min_start_goal_distance", "None or >= 0")
         for f in ("render", "goal_marker", "random_bias_sign", "physics_contacts"):
             need(isinstance(getattr(self, f), bool), f, "True or False")
-        need(isinstance(self.camera_culling, bool) or self.camera_culling == "auto",
-             "camera_culling", 'True, False or "auto"')
+        need(self.camera_method in ("auto",) + CAMERA_METHODS, "camera_method",
+             ", ".join(("auto",) + CAMERA_METHODS))
 
 
 @struct.dataclass
@@ -169,6 +170,14 @@ class State:
     done: jax.Array
     metrics: dict[str, jax.Array]
     info: dict[str, Any]
+
+
+def resolve_camera_method(method: str, backend: str | None = None) -> str:
+    """The camera method that `EnvConfig.camera_method` names on `backend` (default: JAX's):
+    "auto" is "culled" on a CPU and "reference" on an accelerator (see `EnvConfig`)."""
+    if method != "auto":
+        return method
+    return "culled" if (backend or jax.default_backend()) == "cpu" else "reference"
 
 
 def _farthest(points: np.ndarray, others: np.ndarray, chunk: int = 2048) -> np.ndarray:
@@ -259,9 +268,7 @@ class NavEnv:
             camera_geoms = np.setdiff1d(camera_geoms, geo.goal_geoms)
         self.camera = (FisheyeCamera(model, camera_geoms, config.image_height, config.image_width,
                                      config.fov_deg, mount_height=float(self.camera_offset[2]),
-                                     culling=(jax.default_backend() == "cpu"
-                                              if config.camera_culling == "auto"
-                                              else config.camera_culling))
+                                     method=resolve_camera_method(config.camera_method))
                        if config.render else None)
         self.rangefinder = Rangefinder(model, geo.obstacle_geoms, config.num_range_rays,
                                        config.range_max, half_length, half_width)

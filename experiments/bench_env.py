@@ -2,7 +2,7 @@
 
     python experiments/bench_env.py --scene office --num-envs 1,16 --steps 50
     python experiments/bench_env.py --scene office --num-envs 1,256,1024,4096   # on a GPU
-        [--reference-camera]   # also the camera's brute-force reference path
+        [--cameras auto,reference,fused]   # the camera methods timed (default: auto)
 
 Each measurement runs `--steps` auto-reset steps of N environments inside one jitted
 `lax.scan` (random actions), after a warm-up call, and reports the median of `--repeats` timed
@@ -39,9 +39,9 @@ def _timed(fn, *args, repeats):
 
 
 def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int, repeats: int,
-          noise: str, culling: bool = True):
+          noise: str, camera: str = "auto"):
     env = envs.AutoReset(envs.make(scene, render=render, image_height=height,
-                                   image_width=width, noise=noise, camera_culling=culling))
+                                   image_width=width, noise=noise, camera_method=camera))
     reset = jax.jit(jax.vmap(env.reset))
 
     def rollout(state, key):
@@ -61,8 +61,9 @@ def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int,
     compiled = roll.lower(state, jax.random.PRNGKey(1)).compile()
     t_compile = time.perf_counter() - t0
     t_run, (state, _) = _timed(compiled, state, jax.random.PRNGKey(1), repeats=repeats)
-    culled = render and env.env.camera.culled is not None
-    row = dict(scene=scene, num_envs=n, render=render, culled=culled, height=height, width=width,
+    method = env.env.camera.method if render else None
+    row = dict(scene=scene, num_envs=n, render=render, camera=method,
+               culled=method == "culled", height=height, width=width,
                steps=steps, seconds=t_run, steps_per_s=n * steps / t_run,
                compile_rollout_s=t_compile, compile_reset_s=t_reset_compile,
                device=str(jax.devices()[0].device_kind), backend=jax.default_backend())
@@ -95,24 +96,23 @@ def main(argv=None):
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--noise", default="high")
     p.add_argument("--no-render-only", action="store_true", help="skip the rendering runs")
-    p.add_argument("--reference-camera", action="store_true",
-                   help="also time the camera's reference path (camera_culling=False)")
+    p.add_argument("--cameras", default="auto",
+                   help="comma-separated camera methods to time with rendering on: auto or any "
+                        "of envs.camera.CAMERA_METHODS (reference, culled, fused)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []
     for n in [int(x) for x in args.num_envs.split(",")]:
-        cases = [(False, True)] if args.no_render_only else [(True, True), (False, True)]
-        if args.reference_camera and not args.no_render_only:
-            cases.insert(1, (True, False))
-        for render, culling in cases:
+        cases = [] if args.no_render_only else [(True, c) for c in args.cameras.split(",")]
+        for render, camera in cases + [(False, "auto")]:
             row = bench(args.scene, n, args.steps, render, args.height, args.width,
-                        args.repeats, args.noise, culling)
+                        args.repeats, args.noise, camera)
             rows.append(row)
             print(json.dumps(row), flush=True)
     print("\n| scene | envs | camera | env steps/s | compile rollout (s) | render share |")
     print("|---|---|---|---|---|---|")
     for r in rows:
-        cam = (f"{r['height']}x{r['width']}" + (" culled" if r.get("culled") else " reference")
+        cam = (f"{r['height']}x{r['width']} {r.get('camera') or ('culled' if r.get('culled') else 'reference')}"
                if r["render"] else "off")
         share = f"{r['render_share']:.0%}" if "render_share" in r else "-"
         print(f"| {r['scene']} | {r['num_envs']} | {cam} | {r['steps_per_s']:,.0f} | "

@@ -63,7 +63,7 @@ def poses(env, n: int, seed: int = 0):
 
 
 METHODS = ("camera", "caster", "camera_culled", "culled_caster", "culled_caster_min_passes",
-           "mjx.ray")
+           "camera_fused", "camera_fused_b128", "camera_fused_b512", "mjx.ray")
 
 
 def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
@@ -72,9 +72,10 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
     "vs_camera" is set where the reference camera's row is among them."""
     from mujoco import mjx
 
-    env = envs.make(scene, image_height=height, image_width=width, camera_culling=False)
+    env = envs.make(scene, image_height=height, image_width=width, camera_method="reference")
     cam, off = env.camera, env.camera_offset
-    culled = envs.make(scene, image_height=height, image_width=width, camera_culling=True).camera
+    culled = envs.make(scene, image_height=height, image_width=width,
+                       camera_method="culled").camera
     data = jax.jit(env.reset)(jax.random.PRNGKey(0)).data  # the scene's geoms (movers at start)
     xpos, xmat = data.geom_xpos, data.geom_xmat
     p = poses(env, n)
@@ -117,6 +118,15 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
                               float(off[2]), selection="min_passes")
         methods["culled_caster_min_passes"] = lambda pos, yaw: jnp.where(jnp.isfinite(
             d := passes.distance(xpos, xmat, pos, yaw)[0]), d, 0.0)
+    from envs.camera import FisheyeCamera
+
+    for name, block in (("camera_fused", 256), ("camera_fused_b128", 128),
+                        ("camera_fused_b512", 512)):
+        if only is None and name != "camera_fused":
+            continue  # the other blocks are timed one at a time (--only, --isolate-s)
+        fused = FisheyeCamera(env.mj_model, cam.caster.geom_ids, height, width, cam.fov_deg,
+                              method="fused", fused_block=block)
+        methods[name] = (lambda f: lambda pos, yaw: f.render(xpos, xmat, pos, yaw))(fused)
     if mjx_ray:
         robot = int(env.geometry.robot_body)
 

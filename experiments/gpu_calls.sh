@@ -10,6 +10,7 @@
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh camera_env   # issue 12: the cameras and the env at 4,096 envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
+#     bash experiments/gpu_calls.sh fused        # issue 12: the fused Pallas camera, tested, timed
 #     bash experiments/gpu_calls.sh repro        # issue 11: the office reproduction, one call
 #     bash experiments/gpu_calls.sh repro_a      # issue 11: the office reproduction, part 1
 #     bash experiments/gpu_calls.sh repro_b      # issue 11: part 2 (carry .repro/), + a GIF
@@ -152,7 +153,7 @@ bench)
   # each stage has its own time box, so one slow stage cannot take the others' results with it
   {
     echo "== bench_env"; timeout 120 python experiments/bench_env.py --scene office --num-envs 1024 \
-      --steps 20 --reference-camera --json "$OUT/bench_env.json"
+      --steps 20 --cameras auto,reference --json "$OUT/bench_env.json"
     echo "== bench_env 4096, the fusion autotuner off (its rangefinder casts distances alone)"
     XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
@@ -165,6 +166,23 @@ bench)
       --json "$OUT/bench_train.json"
   } > "$OUT/log.txt" 2>&1
   ;;
+fused)
+  # the fused camera (envs.fused_camera): its exactness test with the kernel compiled by Triton
+  # (pytest's wheel carried), then frames/s against the reference camera in the same call, one
+  # process per method, and the env step at 4,096 envs with each
+  {
+    echo "== tests/test_fused_camera.py on the GPU (compiled)"
+    timeout 200 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py
+    for m in camera camera_fused camera_fused_b128 camera_fused_b512; do
+      echo "== bench_render 4096 $m"; timeout 75 python experiments/bench_render.py --scenes office \
+        --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $m --json "$OUT/render_$m.json"
+    done
+    echo "== bench_env 4096, reference and fused (the fusion autotuner off for the rangefinder)"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 150 python \
+      experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
+      --cameras reference,fused --json "$OUT/bench_env_4096.json"
+  } > "$OUT/log.txt" 2>&1
+  ;;
 quick)
   # the camera and the deployed step only, for a call of about 3 minutes
   {
@@ -175,7 +193,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|quick" >&2; exit 2
+  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|quick|fused" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"

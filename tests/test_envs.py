@@ -212,13 +212,13 @@ def test_bad_names_and_overrides():
         envs.make("office", noise="loud")
     with pytest.raises(ValueError, match="fov_deg=400"):
         envs.make("office", fov_deg=400)
-    with pytest.raises(ValueError, match="camera_culling='sometimes'.*auto"):
-        envs.make("office", camera_culling="sometimes")
+    with pytest.raises(ValueError, match="camera_method=.sometimes.*auto, reference, culled, fused"):
+        envs.make("office", camera_method="sometimes")
     # "auto": the culled camera on a CPU backend (the reference path on an accelerator)
     auto = envs.make("office", image_height=64, image_width=80)
     assert (auto.camera.culled is not None) == (jax.default_backend() == "cpu")
     assert envs.make("office", image_height=64, image_width=80,
-                     camera_culling=False).camera.culled is None
+                     camera_method="reference").camera.culled is None
     with pytest.raises(ValueError, match="min_start_goal_distance=100"):
         envs.make("office", min_start_goal_distance=100, image_height=4, image_width=4)
     with pytest.raises(ValueError, match="already registered"):

@@ -87,7 +87,7 @@ def test_culled_camera_matches_mj_ray(scene):
     (or both miss), and where the geom is the same the distance is within 1e-3 m."""
     from envs.camera import rotate_yaw
 
-    env = envs.make(scene, image_height=64, image_width=80, camera_culling=True)
+    env = envs.make(scene, image_height=64, image_width=80, camera_method="culled")
     cam, geo, model = env.camera, env.geometry, env.mj_model
     assert cam.culled is not None and cam.culled.culled_ids.size > 0
     data = mujoco.MjData(model)
@@ -175,7 +175,7 @@ def test_culled_capsule_pool_matches_the_reference_in_a_crowd():
     geom on >= 99.5 % of rays and the same distance there; a negative count is refused."""
     from envs.camera import rotate_yaw
 
-    env = envs.make("canteen", image_height=64, image_width=80, camera_culling=True)
+    env = envs.make("canteen", image_height=64, image_width=80, camera_method="culled")
     cam, model = env.camera, env.mj_model
     pooled = CulledCaster(model, cam.caster.geom_ids, cam.directions,
                           float(env.camera_offset[2]), capsule_candidates=2)

@@ -1,0 +1,318 @@
+"""The fisheye camera as one fused Pallas kernel: ray tests, nearest hit and shading per pixel.
+
+`FisheyeCamera`'s XLA paths (envs.camera) compute a frame in several kernels: the rays x geoms
+distance reduction, then the normal and the colour of each pixel from gathers of per-geom rows,
+with the (envs x pixels) intermediates in device memory between them. On an H100 the shading and
+the gathers cost about three times the distances (BENCHMARKS.md, session 7: the culled caster's
+distances alone ran at 325k frames/s, its full frames at 76k). Here one Pallas kernel does all of
+it for a block of pixels of one frame in registers and writes only the colours:
+
+- each geom's test is straight-line code specialised at construction: a static box rotated by a
+  multiple of 90 degrees about z (the walls and furniture of every built-in scene) is an
+  axis-aligned slab in world coordinates, tested with the ray's three reciprocals shared by all
+  such boxes (two multiplies, a min and a max per axis); mocap geoms (the movers, the goal post)
+  read their pose from a small per-frame table; capsules and spheres take the quadratic;
+- the loop over geoms keeps the nearest distance and its geom only; after it, the hit geom's row
+  of the table is gathered once per pixel for its normal, colour and the floor's chequer.
+
+Exactly the scenes' geometry is supported: geoms that never tilt (static or mocap, rotated about
+z only; `envs.raycast._upright_geoms`) of type box, capsule, sphere, and planes facing +z. Any
+other geom raises `ValueError` naming it. The ray tests and the shading are those of
+`RayCaster` / `FisheyeCamera._shade` (the reference path), in the same order and with the same
+tie rule (the first geom of the reference's order wins), so the frames agree with the reference
+to rounding (tests/test_fused_camera.py); at a box's edge the face is chosen by the same rule.
+
+On a CUDA GPU the kernel is compiled by Pallas's Triton backend; on the CPU it runs through
+Pallas's interpreter (correct, slow: the tests use it at tiny sizes). Other backends raise.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs.raycast import (GEOM_BOX, GEOM_CAPSULE, GEOM_PLANE, GEOM_SPHERE, INF, SUPPORTED,
+                          _upright_geoms)
+
+_EPS = 1e-9
+ROW = 16  # floats per geom row of the per-frame table (and the header's length)
+# row fields: centre x y z, cos and sin of the yaw, half sizes x y z, type, colour r g b, floor
+_CX, _CY, _CZ, _C, _S, _HX, _HY, _HZ, _TYPE, _R, _G, _B, _FLOOR = range(13)
+BLOCKS = (64, 128, 256, 512, 1024)
+
+
+def _recip(d):
+    """The reference's guarded reciprocal (`envs.raycast._slab`)."""
+    return 1.0 / jnp.where(jnp.abs(d) < _EPS, _EPS, d)
+
+
+def _first_root(a, b, c):
+    """`envs.raycast._quadratic_first`: the smallest t >= 0 of a t^2 + 2 b t + c = 0, or inf."""
+    disc = b * b - a * c
+    root = jnp.sqrt(jnp.maximum(disc, 0.0))
+    inv_a = 1.0 / jnp.where(jnp.abs(a) < _EPS, _EPS, a)
+    t0 = (-b - root) * inv_a
+    t1 = (-b + root) * inv_a
+    t = jnp.where(t0 >= 0, t0, t1)
+    return jnp.where((disc >= 0) & (t >= 0), t, INF)
+
+
+class FusedCamera:
+    """Renders frames of R rays (fixed camera-frame directions) as one Pallas kernel.
+
+    Args:
+      model: the compiled MjModel; geom_ids: the geoms the camera sees.
+      directions: (R, 3) unit ray directions in the camera frame (envs.camera).
+      colours: (ngeom, 3) float colours in [0, 255]; background: (3,).
+      floor_tile, shading: the reference shading's constants (envs.camera).
+      block: pixels per kernel instance, one of `BLOCKS`.
+      interpret: run through Pallas's interpreter; None: on the CPU only.
+    """
+
+    def __init__(self, model: mujoco.MjModel, geom_ids, directions: np.ndarray,
+                 colours: np.ndarray, background: np.ndarray, floor_tile: float,
+                 block: int = 256, num_warps: int | None = None,
+                 interpret: bool | None = None):
+        if block not in BLOCKS:
+            raise ValueError(f"block={block!r} is invalid; allowed: {', '.join(map(str, BLOCKS))}")
+        geom_ids = np.asarray(sorted(set(int(g) for g in geom_ids)), np.int32)
+        if geom_ids.size == 0:
+            raise ValueError("the fused camera needs at least one geom")
+        types = np.asarray(model.geom_type[geom_ids], np.int32)
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        upright = _upright_geoms(model, geom_ids)
+        for g, t, up in zip(geom_ids, types, upright):
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g)) or f"#{g}"
+            if t not in SUPPORTED:
+                raise ValueError(f"the fused camera supports box, capsule, sphere and plane "
+                                 f"geoms; geom {name!r} is {mujoco.mjtGeom(t).name}")
+            if not up:
+                raise ValueError(f"the fused camera needs geoms that never tilt (static or "
+                                 f"mocap, rotated about z only); geom {name!r} can tilt: use "
+                                 f"the reference camera")
+            if t == GEOM_PLANE and data.geom_xmat[g][8] < 0:
+                raise ValueError(f"plane {name!r} faces down; the fused camera's planes face +z")
+        self.geom_ids = geom_ids
+        self.num_rays = int(directions.shape[0])
+        self.block = int(block)
+        self.num_warps = num_warps
+        self.interpret = interpret
+        self._background = tuple(float(x) for x in np.asarray(background, np.float32))
+        self._tile = float(floor_tile)
+        body = model.geom_bodyid[geom_ids]
+        self._static = np.asarray(model.body_mocapid[body] < 0)
+        pos = np.asarray(data.geom_xpos[geom_ids], np.float64)
+        mat = np.asarray(data.geom_xmat[geom_ids], np.float64)
+        size = np.asarray(model.geom_size[geom_ids], np.float64)
+        # the static columns of the per-frame table (types, half sizes, colours, floor flag)
+        rows = np.zeros((geom_ids.size, ROW), np.float32)
+        rows[:, _HX:_HZ + 1] = size
+        rows[:, _TYPE] = types
+        rows[:, _R:_B + 1] = np.asarray(colours, np.float32)[geom_ids]
+        rows[:, _FLOOR] = types == GEOM_PLANE
+        self._rows = rows
+        # the reference's order (RayCaster.groups: by type, upright first, ascending id), so
+        # that ties go the same way
+        order = []
+        for t in SUPPORTED:
+            for j in np.flatnonzero(types == t):
+                order.append(int(j))
+        self._tests = []  # (kind, compact index j, constants)
+        for j in order:
+            t, static = int(types[j]), bool(self._static[j])
+            c, s = float(mat[j, 0]), float(mat[j, 3])
+            hx, hy, hz = (float(x) for x in size[j])
+            cx, cy, cz = (float(x) for x in pos[j])
+            if t == GEOM_BOX and static and (abs(abs(c) - 1) < 1e-6 or abs(abs(s) - 1) < 1e-6):
+                ex, ey = (hx, hy) if abs(abs(c) - 1) < 1e-6 else (hy, hx)
+                self._tests.append(("aabb", j, (cx - ex, cx + ex, cy - ey, cy + ey,
+                                                cz - hz, cz + hz)))
+            elif t == GEOM_BOX:
+                self._tests.append(("box", j, (hx, hy, hz)))
+            elif t == GEOM_CAPSULE:
+                self._tests.append(("capsule", j, (hx, hy)))
+            elif t == GEOM_SPHERE:
+                self._tests.append(("sphere", j, (hx,)))
+            else:
+                self._tests.append(("plane", j, (hx, hy)))
+        pad = (-self.num_rays) % self.block
+        d = np.asarray(directions, np.float32)
+        d = np.concatenate([d, np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (pad, 1))])
+        self._dirs = d  # (R + pad, 3) camera frame
+
+    # ------------------------------------------------------------------ the per-frame table
+    def table(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array
+              ) -> jax.Array:
+        """The kernel's input for one frame: a header (camera position, cos and sin of its yaw)
+        and one row per geom (its centre and yaw from MJX's `geom_xpos` / `geom_xmat`, with
+        the static columns), flattened."""
+        xpos = jnp.asarray(xpos, jnp.float32)[self.geom_ids]
+        xmat = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 9))[self.geom_ids]
+        rows = jnp.asarray(self._rows)
+        rows = rows.at[:, _CX:_CZ + 1].set(xpos)
+        rows = rows.at[:, _C].set(xmat[:, 0]).at[:, _S].set(xmat[:, 3])
+        position = jnp.asarray(position, jnp.float32)
+        header = jnp.concatenate([position, jnp.stack([jnp.cos(yaw), jnp.sin(yaw)]),
+                                  jnp.zeros(ROW - 5, jnp.float32)])
+        return jnp.concatenate([header, rows.reshape(-1)])
+
+    # ------------------------------------------------------------------ the kernel
+    def _kernel(self, tab_ref, ux_ref, uy_ref, uz_ref, r_ref, g_ref, b_ref, *hit_refs):
+        ox, oy, oz, cyaw, syaw = (tab_ref[i] for i in range(5))
+        ux, uy, dz = ux_ref[...], uy_ref[...], uz_ref[...]
+        dx = cyaw * ux - syaw * uy
+        dy = syaw * ux + cyaw * uy
+        ix, iy, iz = _recip(dx), _recip(dy), _recip(dz)
+        a_xy = dx * dx + dy * dy  # the capsules' quadratic coefficient
+        best_t = jnp.full(dx.shape, INF, jnp.float32)
+        best_j = jnp.full(dx.shape, -1, jnp.int32)
+
+        def load(j, field):
+            return tab_ref[ROW * (j + 1) + field]
+
+        for kind, j, k in self._tests:
+            if kind == "aabb":  # static box, axis-aligned in the world: shared reciprocals
+                x0, x1, y0, y1, z0, z1 = k
+                tn, tf = -INF, INF
+                for lo, hi, o, inv in ((x0, x1, ox, ix), (y0, y1, oy, iy), (z0, z1, oz, iz)):
+                    t1 = (lo - o) * inv
+                    t2 = (hi - o) * inv
+                    tn = jnp.maximum(tn, jnp.minimum(t1, t2))
+                    tf = jnp.minimum(tf, jnp.maximum(t1, t2))
+                t = jnp.where((tf >= tn) & (tf >= 0), jnp.where(tn >= 0, tn, tf), INF)
+            elif kind in ("box", "plane"):  # upright: the local frame is the yaw
+                c, s = load(j, _C), load(j, _S)
+                rx, ry, rz = ox - load(j, _CX), oy - load(j, _CY), oz - load(j, _CZ)
+                lo = (rx * c + ry * s, ry * c - rx * s, rz)
+                ld = (dx * c + dy * s, dy * c - dx * s, dz)
+                if kind == "box":
+                    tn, tf = -INF, INF
+                    for i, (h, inv) in enumerate(zip(k, (_recip(ld[0]), _recip(ld[1]), iz))):
+                        t1 = (-h - lo[i]) * inv
+                        t2 = (h - lo[i]) * inv
+                        tn = jnp.maximum(tn, jnp.minimum(t1, t2))
+                        tf = jnp.minimum(tf, jnp.maximum(t1, t2))
+                    t = jnp.where((tf >= tn) & (tf >= 0), jnp.where(tn >= 0, tn, tf), INF)
+                else:
+                    t = -lo[2] / jnp.where(jnp.abs(dz) < _EPS, -_EPS, dz)
+                    hit = (dz < -_EPS) & (t >= 0)
+                    for i in range(2):
+                        if k[i] > 0:
+                            hit &= jnp.abs(lo[i] + t * ld[i]) <= k[i]
+                    t = jnp.where(hit, t, INF)
+            else:  # capsule, sphere: symmetric about the vertical axis, world x, y as local
+                rx, ry, rz = ox - load(j, _CX), oy - load(j, _CY), oz - load(j, _CZ)
+                r = k[0]
+                if kind == "capsule":
+                    h = k[1]
+                    b = rx * dx + ry * dy
+                    t = _first_root(a_xy, b, rx * rx + ry * ry - r * r)
+                    t = jnp.where(jnp.abs(rz + t * dz) <= h, t, INF)
+                    caps = ((h, True), (-h, False))
+                else:
+                    t = jnp.full(dx.shape, INF, jnp.float32)
+                    caps = ((0.0, None),)
+                for zc, top in caps:
+                    ozc = rz - zc
+                    ts = _first_root(1.0, rx * dx + ry * dy + ozc * dz,
+                                     rx * rx + ry * ry + ozc * ozc - r * r)
+                    if top is not None:
+                        z = rz + ts * dz
+                        ts = jnp.where((z >= zc) if top else (z <= zc), ts, INF)
+                    t = jnp.minimum(t, ts)
+            closer = t < best_t
+            best_t = jnp.where(closer, t, best_t)
+            best_j = jnp.where(closer, j, best_j)
+
+        # shading (FisheyeCamera._shade): the hit geom's row, gathered once per pixel
+        found = best_t < INF
+        t = jnp.where(found, best_t, 0.0)
+        jj = jnp.maximum(best_j, 0)
+
+        def row(field):
+            return tab_ref[ROW * (jj + 1) + field]
+
+        px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+        c, s = row(_C), row(_S)
+        rx, ry, rz = px - row(_CX), py - row(_CY), pz - row(_CZ)
+        lx, ly, lz = rx * c + ry * s, ry * c - rx * s, rz
+        hx, hy, hz = row(_HX), row(_HY), row(_HZ)
+        gtype = row(_TYPE)
+        # envs.raycast._local_normal, then |n . d| in the geom frame
+        n0 = jnp.abs(lx) / jnp.maximum(hx, _EPS)
+        n1 = jnp.abs(ly) / jnp.maximum(hy, _EPS)
+        n2 = jnp.abs(lz) / jnp.maximum(hz, _EPS)
+        ax0 = (n0 >= n1) & (n0 >= n2)
+        ax1 = ~ax0 & (n1 >= n2)
+        ax2 = ~ax0 & ~ax1
+        box = (jnp.where(ax0, jnp.sign(lx), 0.0), jnp.where(ax1, jnp.sign(ly), 0.0),
+               jnp.where(ax2, jnp.sign(lz), 0.0))
+        cap = (lx, ly, lz - jnp.minimum(jnp.maximum(lz, -hy), hy))
+        is_box, is_cap = gtype == GEOM_BOX, gtype == GEOM_CAPSULE
+        is_sph = gtype == GEOM_SPHERE
+        n = [jnp.where(is_box, box[i], jnp.where(is_cap, cap[i], jnp.where(
+            is_sph, (lx, ly, lz)[i], 1.0 if i == 2 else 0.0))) for i in range(3)]
+        norm = jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), _EPS)
+        ldx, ldy = dx * c + dy * s, dy * c - dx * s
+        facing = jnp.abs(n[0] * ldx + n[1] * ldy + n[2] * dz) / norm
+        tile_sum = jnp.floor(px / self._tile) + jnp.floor(py / self._tile)
+        tile = tile_sum - 2.0 * jnp.floor(tile_sum * 0.5)
+        scale = jnp.where(row(_FLOOR) > 0.5, 0.85 + 0.3 * tile, 1.0)
+        light = (0.35 + 0.65 * facing) / (1.0 + (t / 8.0) ** 2) * scale
+        for ref, field, bg in zip((r_ref, g_ref, b_ref), (_R, _G, _B), self._background):
+            ref[...] = jnp.where(found, row(field) * light, bg)
+        if hit_refs:
+            hit_refs[0][...] = best_t
+            hit_refs[1][...] = best_j
+
+    @functools.cached_property
+    def _call(self):
+        from jax.experimental import pallas as pl
+
+        backend = jax.default_backend()
+        interpret = (backend == "cpu") if self.interpret is None else self.interpret
+        if not interpret and backend != "gpu":
+            raise ValueError(f"the fused camera compiles for CUDA GPUs (Pallas Triton) or runs "
+                             f"interpreted on the CPU; backend {backend!r} is not supported: "
+                             f"use the reference camera")
+        params = None
+        if not interpret and self.num_warps is not None:
+            from jax.experimental.pallas import triton as plgpu
+            params = plgpu.CompilerParams(num_warps=self.num_warps)
+        n = self._dirs.shape[0]
+        width = ROW * (self.geom_ids.size + 1)
+        lane = pl.BlockSpec((self.block,), lambda i: (i,))
+
+        def call(with_hits):
+            outs = [jax.ShapeDtypeStruct((n,), jnp.float32)] * 3
+            if with_hits:
+                outs += [jax.ShapeDtypeStruct((n,), jnp.float32),
+                         jax.ShapeDtypeStruct((n,), jnp.int32)]
+            return pl.pallas_call(
+                self._kernel, out_shape=tuple(outs), grid=(n // self.block,),
+                in_specs=[pl.BlockSpec((width,), lambda i: (0,)), lane, lane, lane],
+                out_specs=tuple([lane] * len(outs)), interpret=interpret,
+                compiler_params=params, name="fused_fisheye")
+
+        return {False: call(False), True: call(True)}
+
+    def render(self, xpos, xmat, position, yaw) -> jax.Array:
+        """Colours (R, 3) float32 of one frame, in pixel order."""
+        d = jnp.asarray(self._dirs)
+        r, g, b = self._call[False](self.table(xpos, xmat, position, yaw), d[:, 0], d[:, 1],
+                                    d[:, 2])
+        return jnp.stack([r, g, b], axis=-1)[:self.num_rays]
+
+    def cast(self, xpos, xmat, position, yaw):
+        """(colours (R, 3), distance (R,) inf on a miss, MuJoCo geom id (R,) -1 on a miss)."""
+        d = jnp.asarray(self._dirs)
+        r, g, b, t, j = self._call[True](self.table(xpos, xmat, position, yaw), d[:, 0],
+                                         d[:, 1], d[:, 2])
+        n = self.num_rays
+        geom = jnp.where(j >= 0, jnp.asarray(self.geom_ids)[jnp.maximum(j, 0)], -1)
+        return jnp.stack([r, g, b], axis=-1)[:n], t[:n], geom[:n]

@@ -1,0 +1,99 @@
+"""The fused Pallas camera (envs.fused_camera) against C MuJoCo's mj_ray and the reference camera
+on every registered scene. On the CPU the kernel runs through Pallas's interpreter; on a CUDA GPU
+(`pytest tests/test_fused_camera.py` there) the same test checks the compiled Triton kernel."""
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs.camera import BACKGROUND, FLOOR_TILE, FisheyeCamera, rotate_yaw
+from envs.fused_camera import FusedCamera
+
+
+def _poses(env, n, seed):
+    """A data with the movers anywhere (two of them crowded together) and n random free camera
+    poses at the mount height."""
+    model, geo = env.mj_model, env.geometry
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(seed)
+    free = geo.free_points(0.47)
+    if model.nmocap:
+        data.mocap_pos[:, :2] = free[rng.integers(0, len(free), model.nmocap)]
+        data.mocap_pos[1:2, :2] = data.mocap_pos[0, :2] + rng.uniform(-0.5, 0.5, 2)
+    mujoco.mj_forward(model, data)
+    xy = free[rng.integers(0, len(free), n)]
+    yaw = rng.uniform(-np.pi, np.pi, n).astype(np.float32)
+    origins = np.concatenate([xy, np.full((n, 1), float(env.camera_offset[2]))], 1)
+    return data, origins.astype(np.float32), yaw
+
+
+@pytest.mark.parametrize("scene", envs.registered())
+def test_fused_camera_matches_mj_ray_and_the_reference(scene):
+    """Per pixel: the same hit geom as mj_ray on >= 99.5 % of pixels (or both miss), the
+    distance within 1e-3 m where it is the same; the colours within 0.5 of the reference
+    camera's (RayCaster + FisheyeCamera._shade) on >= 99.5 % of pixels."""
+    env = envs.make(scene, image_height=48, image_width=64, camera_method="fused")
+    cam, model = env.camera, env.mj_model
+    assert cam.method == "fused" and cam.fused is not None and cam.culled is None
+    data, origins, yaw = _poses(env, 4, seed=7)
+    xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
+    rgb, t, geom = map(np.asarray, jax.jit(jax.vmap(
+        lambda o, y: cam.fused.cast(xpos, xmat, o, y)))(origins, yaw))
+    frames = np.asarray(jax.jit(jax.vmap(lambda o, y: cam.render(xpos, xmat, o, y)))(
+        origins, yaw))
+    reference = FisheyeCamera(model, cam.caster.geom_ids, cam.height, cam.width, cam.fov_deg)
+    ref = np.asarray(jax.jit(jax.vmap(lambda o, y: reference.render(xpos, xmat, o, y)))(
+        origins, yaw))
+    assert frames.shape == ref.shape == (4, cam.height, cam.width, 3)
+    np.testing.assert_array_equal(frames.reshape(4, -1, 3), rgb)  # render is cast's colours
+    nray = cam.directions.shape[0]
+    agree = []
+    for k in range(len(origins)):
+        dirs = np.asarray(rotate_yaw(cam.directions, yaw[k]), np.float64)
+        gid = np.zeros(nray, np.int32)
+        dist = np.zeros(nray)
+        mujoco.mj_multiRay(model, data, origins[k].astype(np.float64), dirs.reshape(-1), None,
+                           1, env.geometry.robot_body, gid, dist, None, nray, mujoco.mjMAXVAL)
+        missed = gid < 0
+        same = (geom[k] == gid) & ~missed
+        np.testing.assert_allclose(t[k][same], dist[same], atol=1e-3)
+        agree.append(same | (missed & np.isinf(t[k])))
+    assert np.mean(agree) >= 0.995, np.mean(agree)
+    close = np.all(np.abs(frames - ref) <= 0.5, axis=-1)
+    assert np.mean(close) >= 0.995, np.mean(close)
+    assert frames.std() > 10  # not a blank frame: walls, furniture and the floor's tiles
+
+
+def test_fused_camera_block_sizes_agree_and_bad_input_is_refused():
+    """Every block size renders the same frame (the padding of the last block is cut off);
+    an unknown block size, an unknown method and a tilted geom are refused by name."""
+    env = envs.make("maze", image_height=20, image_width=24, camera_method="reference")
+    model, cam = env.mj_model, env.camera
+    data, origins, yaw = _poses(env, 2, seed=3)
+    xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
+    out = []
+    for block in (64, 512):  # 480 pixels: one partial block of 512, eight blocks of 64 less 32
+        fused = FusedCamera(model, cam.caster.geom_ids, cam.directions, cam.colours, BACKGROUND,
+                            FLOOR_TILE, block=block)
+        out.append(np.asarray(jax.jit(jax.vmap(lambda o, y: fused.render(xpos, xmat, o, y)))(
+            origins, yaw)))
+    assert out[0].shape == (2, 480, 3)
+    np.testing.assert_allclose(out[0], out[1], atol=1e-3)
+    with pytest.raises(ValueError, match="block=100 is invalid; allowed: 64, 128"):
+        FusedCamera(model, cam.caster.geom_ids, cam.directions, cam.colours, BACKGROUND,
+                    FLOOR_TILE, block=100)
+    with pytest.raises(ValueError, match="method='raster' is invalid; allowed: reference, "
+                                         "culled, fused"):
+        FisheyeCamera(model, cam.caster.geom_ids, 8, 8, 210.0, method="raster")
+    with pytest.raises(ValueError, match="method='culled' needs mount_height"):
+        FisheyeCamera(model, cam.caster.geom_ids, 8, 8, 210.0, method="culled")
+    tilted = mujoco.MjModel.from_xml_string("""
+    <mujoco><worldbody>
+      <geom type="plane" size="0 0 1"/>
+      <geom name="leaning" type="box" pos="1 0 1" size="0.3 0.2 0.4" euler="0.4 0 0"/>
+    </worldbody></mujoco>""")
+    with pytest.raises(ValueError, match="geom 'leaning' can tilt"):
+        FusedCamera(tilted, [0, 1], cam.directions, np.zeros((2, 3), np.float32), BACKGROUND,
+                    FLOOR_TILE)
