@@ -25,7 +25,7 @@ regime and its bias and std intervals), which is what an integrity monitor may r
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional, Union
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp

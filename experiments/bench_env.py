@@ -112,8 +112,8 @@ def main(argv=None):
     print("\n| scene | envs | camera | env steps/s | compile rollout (s) | render share |")
     print("|---|---|---|---|---|---|")
     for r in rows:
-        cam = (f"{r['height']}x{r['width']} {r.get('camera') or ('culled' if r.get('culled') else 'reference')}"
-               if r["render"] else "off")
+        method = r.get("camera") or ("culled" if r.get("culled") else "reference")
+        cam = f"{r['height']}x{r['width']} {method}" if r["render"] else "off"
         share = f"{r['render_share']:.0%}" if "render_share" in r else "-"
         print(f"| {r['scene']} | {r['num_envs']} | {cam} | {r['steps_per_s']:,.0f} | "
               f"{r['compile_rollout_s']:.1f} | {share} |")

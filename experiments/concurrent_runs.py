@@ -124,7 +124,8 @@ def main(argv=None) -> int:
         videos = {name: [sys.executable, "-m", "eirm_jax.evaluate", "--run", str(out / name),
                          "--noise", "level0", "--episodes", str(max(2, args.video_episodes)),
                          "--video-episodes", str(args.video_episodes),
-                         "--video-stride", str(args.video_stride), "--video", str(video_dir / f"{name}.gif"),
+                         "--video-stride", str(args.video_stride),
+                         "--video", str(video_dir / f"{name}.gif"),
                          "--out", str(out / name / "video_test.jsonl")]
                   for name, code in codes.items() if code == 0}
         launch(videos, out, target, env, args.video_deadline_s
