@@ -53,8 +53,9 @@ def rotate_yaw(vectors: jax.Array, yaw: jax.Array) -> jax.Array:
 CAMERA_METHODS = ("reference", "culled", "fused")
 """How `FisheyeCamera` renders: "reference" (`RayCaster`: every ray against every geom, then the
 shading, in XLA), "culled" (`CulledCaster`: per-frame culling of the upright boxes, then the same
-shading) and "fused" (`envs.fused_camera.FusedCamera`: the ray tests, the nearest hit and the
-shading of a block of pixels in one Pallas kernel; CUDA GPUs, or interpreted on the CPU)."""
+shading) and "fused" (`envs.fused_camera.FusedCamera`: pixels sorted by azimuth into blocks, each block
+testing only the geoms whose bounding circles overlap its wedge, the nearest hit and the shading
+in one Pallas kernel; CUDA GPUs, or interpreted on the CPU)."""
 
 
 class FisheyeCamera:
@@ -62,11 +63,11 @@ class FisheyeCamera:
 
     def __init__(self, model: mujoco.MjModel, geom_ids, height: int, width: int, fov_deg: float,
                  mount_height: float | None = None, method: str = "reference",
-                 fused_block: int = 256):
+                 fused_block: int = 256, fused_cull: bool = True):
         """`method`: one of `CAMERA_METHODS`. "culled" needs `mount_height`, the camera's fixed
         height over the floor; images of fewer than `CulledCaster.MIN_RAYS` pixels take the
         reference path even then, since brute force costs less there. `fused_block`: pixels per
-        instance of the fused kernel."""
+        instance of the fused kernel; `fused_cull`: its per-block azimuth culling (exact)."""
         if method not in CAMERA_METHODS:
             raise ValueError(f"method={method!r} is invalid; allowed: {', '.join(CAMERA_METHODS)}")
         if method == "culled" and mount_height is None:
@@ -85,7 +86,7 @@ class FisheyeCamera:
             from envs.fused_camera import FusedCamera
 
             self.fused = FusedCamera(model, geom_ids, self.directions, self.colours, BACKGROUND,
-                                     FLOOR_TILE, block=fused_block)
+                                     FLOOR_TILE, block=fused_block, cull=fused_cull)
         self.method = method if method != "culled" or use else "reference"
 
     def render(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array

@@ -71,12 +71,19 @@ class FusedCamera:
       floor_tile, shading: the reference shading's constants (envs.camera).
       block: pixels per kernel instance, one of `BLOCKS`.
       interpret: run through Pallas's interpreter; None: on the CPU only.
+      cull: sort the pixels by azimuth into blocks (each a narrow wedge of directions seen from
+        the camera) and skip, per block and frame, every geom whose bounding circle lies
+        outside the block's wedge (the plane is always tested). The skip is uniform over a
+        block, so no lane diverges; which geoms each block tests is one bit per geom, computed
+        per frame in XLA (`cull_mask`). Exact: a ray can hit a geom only if its azimuth lies in
+        the angular interval of the geom's bounding circle. The colours are permuted back to
+        pixel order after the kernel.
     """
 
     def __init__(self, model: mujoco.MjModel, geom_ids, directions: np.ndarray,
                  colours: np.ndarray, background: np.ndarray, floor_tile: float,
                  block: int = 256, num_warps: int | None = None,
-                 interpret: bool | None = None):
+                 interpret: bool | None = None, cull: bool = False):
         if block not in BLOCKS:
             raise ValueError(f"block={block!r} is invalid; allowed: {', '.join(map(str, BLOCKS))}")
         geom_ids = np.asarray(sorted(set(int(g) for g in geom_ids)), np.int32)
@@ -142,8 +149,41 @@ class FusedCamera:
                 self._tests.append(("plane", j, (hx, hy)))
         pad = (-self.num_rays) % self.block
         d = np.asarray(directions, np.float32)
-        d = np.concatenate([d, np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (pad, 1))])
-        self._dirs = d  # (R + pad, 3) camera frame
+        self.cull = bool(cull)
+        if self.cull:
+            # pixels sorted by camera-frame azimuth; the padding repeats the last ray
+            order = np.argsort(np.arctan2(d[:, 1], d[:, 0]), kind="stable").astype(np.int32)
+            order = np.concatenate([order, np.repeat(order[-1:], pad)])
+            inverse = np.empty(self.num_rays, np.int32)
+            inverse[order[::-1]] = np.arange(order.size, dtype=np.int32)[::-1]
+            self._inverse = inverse  # pixel -> its slot in the kernel's order
+            d = d[order]
+        else:
+            d = np.concatenate([d, np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (pad, 1))])
+        self._dirs = d  # (R + pad, 3) camera frame, in the kernel's order
+        nblocks = d.shape[0] // self.block
+        # every geom but the planes is culled; bit n of a block's mask is the n-th of them in
+        # test order
+        self._culled = [n for n, (kind, _, _) in enumerate(self._tests) if kind != "plane"]
+        self._bit = {n: b for b, n in enumerate(self._culled)}
+        self.mask_words = max(1, 1 << max(0, int(np.ceil(np.log2(max(1, -(-len(self._culled)
+                                                                        // 32)))))))
+        j = np.asarray([self._tests[n][1] for n in self._culled], np.int64)
+        radius = np.where(types[j] == GEOM_BOX, np.hypot(size[j, 0], size[j, 1]), size[j, 0])
+        self._cull_ids = geom_ids[j]  # MuJoCo ids, to index geom_xpos
+        self._cull_radius = (radius * 1.001 + 1e-4).astype(np.float32)
+        # each block's wedge: the mid direction and half width of its rays' azimuths (the
+        # smaller of the plain and the shifted-by-2 pi intervals: a block may straddle +-pi),
+        # with a margin; blocks wider than pi / 4 (none at the built-in sizes) test every geom
+        az = np.arctan2(d[:, 1], d[:, 0]).reshape(nblocks, self.block).astype(np.float64)
+        lo, hi = az.min(1), az.max(1)
+        shifted = np.where(az < 0, az + 2 * np.pi, az)
+        wrap = (shifted.max(1) - shifted.min(1)) < (hi - lo)
+        lo = np.where(wrap, shifted.min(1), lo)
+        hi = np.where(wrap, shifted.max(1), hi)
+        mid, half = (lo + hi) / 2, (hi - lo) / 2 + 1e-3
+        self._wedge = np.stack([np.cos(mid), np.sin(mid), np.cos(half), np.sin(half),
+                                (half >= np.pi / 4).astype(np.float64)], 1).astype(np.float32)
 
     # ------------------------------------------------------------------ the per-frame table
     def table(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array
@@ -161,21 +201,47 @@ class FusedCamera:
                                   jnp.zeros(ROW - 5, jnp.float32)])
         return jnp.concatenate([header, rows.reshape(-1)])
 
+    def cull_mask(self, xpos: jax.Array, position: jax.Array, yaw: jax.Array) -> jax.Array:
+        """(blocks x mask_words,) int32: bit b of word b // 32 of a block's words is set when the
+        b-th culled geom's bounding circle (seen from the camera at `position`, heading `yaw`)
+        overlaps the block's wedge of azimuths, or holds the camera."""
+        c = jnp.asarray(xpos, jnp.float32)[jnp.asarray(self._cull_ids)]
+        rx, ry = c[:, 0] - position[0], c[:, 1] - position[1]
+        cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+        fx, fy = rx * cy + ry * sy, ry * cy - rx * sy  # camera frame
+        dist = jnp.sqrt(fx * fx + fy * fy)
+        rad = jnp.asarray(self._cull_radius)
+        sin_w = jnp.minimum(rad / jnp.maximum(dist, 1e-9), 1.0)
+        cos_w = jnp.sqrt(1.0 - sin_w * sin_w)
+        w = jnp.asarray(self._wedge)
+        cos_angle = (fx[None] * w[:, 0:1] + fy[None] * w[:, 1:2]) / jnp.maximum(dist, 1e-9)[None]
+        threshold = w[:, 2:3] * cos_w[None] - w[:, 3:4] * sin_w[None]  # cos(half + width)
+        on = (cos_angle >= threshold - 1e-6) | (dist <= rad)[None] | (w[:, 4:5] > 0.5)
+        nb, ng = on.shape
+        bits = jnp.zeros((nb, self.mask_words * 32), jnp.uint32).at[:, :ng].set(
+            on.astype(jnp.uint32))
+        bits = bits.reshape(nb, self.mask_words, 32) << jnp.arange(32, dtype=jnp.uint32)
+        words = jnp.sum(bits, axis=-1, dtype=jnp.uint32)  # distinct bits: the sum is the OR
+        return jax.lax.bitcast_convert_type(words, jnp.int32).reshape(-1)
+
     # ------------------------------------------------------------------ the kernel
-    def _kernel(self, tab_ref, ux_ref, uy_ref, uz_ref, r_ref, g_ref, b_ref, *hit_refs):
+    def _kernel(self, tab_ref, ux_ref, uy_ref, uz_ref, *refs):
+        if self.cull:
+            mask_ref, refs = refs[0], refs[1:]
+        r_ref, g_ref, b_ref, *hit_refs = refs
         ox, oy, oz, cyaw, syaw = (tab_ref[i] for i in range(5))
         ux, uy, dz = ux_ref[...], uy_ref[...], uz_ref[...]
         dx = cyaw * ux - syaw * uy
         dy = syaw * ux + cyaw * uy
         ix, iy, iz = _recip(dx), _recip(dy), _recip(dz)
         a_xy = dx * dx + dy * dy  # the capsules' quadratic coefficient
-        best_t = jnp.full(dx.shape, INF, jnp.float32)
-        best_j = jnp.full(dx.shape, -1, jnp.int32)
+        best = (jnp.full(dx.shape, INF, jnp.float32), jnp.full(dx.shape, -1, jnp.int32))
 
         def load(j, field):
             return tab_ref[ROW * (j + 1) + field]
 
-        for kind, j, k in self._tests:
+        def test(kind, k, scalars):
+            """The distances of this block's rays to one geom (inf: missed)."""
             if kind == "aabb":  # static box, axis-aligned in the world: shared reciprocals
                 x0, x1, y0, y1, z0, z1 = k
                 tn, tf = -INF, INF
@@ -184,50 +250,63 @@ class FusedCamera:
                     t2 = (hi - o) * inv
                     tn = jnp.maximum(tn, jnp.minimum(t1, t2))
                     tf = jnp.minimum(tf, jnp.maximum(t1, t2))
-                t = jnp.where((tf >= tn) & (tf >= 0), jnp.where(tn >= 0, tn, tf), INF)
-            elif kind in ("box", "plane"):  # upright: the local frame is the yaw
-                c, s = load(j, _C), load(j, _S)
-                rx, ry, rz = ox - load(j, _CX), oy - load(j, _CY), oz - load(j, _CZ)
+                return jnp.where((tf >= tn) & (tf >= 0), jnp.where(tn >= 0, tn, tf), INF)
+            rx, ry, rz, c, s = scalars
+            if kind in ("box", "plane"):  # upright: the local frame is the yaw
                 lo = (rx * c + ry * s, ry * c - rx * s, rz)
                 ld = (dx * c + dy * s, dy * c - dx * s, dz)
-                if kind == "box":
-                    tn, tf = -INF, INF
-                    for i, (h, inv) in enumerate(zip(k, (_recip(ld[0]), _recip(ld[1]), iz))):
-                        t1 = (-h - lo[i]) * inv
-                        t2 = (h - lo[i]) * inv
-                        tn = jnp.maximum(tn, jnp.minimum(t1, t2))
-                        tf = jnp.minimum(tf, jnp.maximum(t1, t2))
-                    t = jnp.where((tf >= tn) & (tf >= 0), jnp.where(tn >= 0, tn, tf), INF)
-                else:
+                if kind == "plane":
                     t = -lo[2] / jnp.where(jnp.abs(dz) < _EPS, -_EPS, dz)
                     hit = (dz < -_EPS) & (t >= 0)
                     for i in range(2):
                         if k[i] > 0:
                             hit &= jnp.abs(lo[i] + t * ld[i]) <= k[i]
-                    t = jnp.where(hit, t, INF)
-            else:  # capsule, sphere: symmetric about the vertical axis, world x, y as local
-                rx, ry, rz = ox - load(j, _CX), oy - load(j, _CY), oz - load(j, _CZ)
-                r = k[0]
-                if kind == "capsule":
-                    h = k[1]
-                    b = rx * dx + ry * dy
-                    t = _first_root(a_xy, b, rx * rx + ry * ry - r * r)
-                    t = jnp.where(jnp.abs(rz + t * dz) <= h, t, INF)
-                    caps = ((h, True), (-h, False))
-                else:
-                    t = jnp.full(dx.shape, INF, jnp.float32)
-                    caps = ((0.0, None),)
-                for zc, top in caps:
-                    ozc = rz - zc
-                    ts = _first_root(1.0, rx * dx + ry * dy + ozc * dz,
-                                     rx * rx + ry * ry + ozc * ozc - r * r)
-                    if top is not None:
-                        z = rz + ts * dz
-                        ts = jnp.where((z >= zc) if top else (z <= zc), ts, INF)
-                    t = jnp.minimum(t, ts)
-            closer = t < best_t
-            best_t = jnp.where(closer, t, best_t)
-            best_j = jnp.where(closer, j, best_j)
+                    return jnp.where(hit, t, INF)
+                tn, tf = -INF, INF
+                for i, (h, inv) in enumerate(zip(k, (_recip(ld[0]), _recip(ld[1]), iz))):
+                    t1 = (-h - lo[i]) * inv
+                    t2 = (h - lo[i]) * inv
+                    tn = jnp.maximum(tn, jnp.minimum(t1, t2))
+                    tf = jnp.minimum(tf, jnp.maximum(t1, t2))
+                return jnp.where((tf >= tn) & (tf >= 0), jnp.where(tn >= 0, tn, tf), INF)
+            # capsule, sphere: symmetric about the vertical axis, world x, y as local
+            r = k[0]
+            if kind == "capsule":
+                h = k[1]
+                t = _first_root(a_xy, rx * dx + ry * dy, rx * rx + ry * ry - r * r)
+                t = jnp.where(jnp.abs(rz + t * dz) <= h, t, INF)
+                caps = ((h, True), (-h, False))
+            else:
+                t = jnp.full(dx.shape, INF, jnp.float32)
+                caps = ((0.0, None),)
+            for zc, top in caps:
+                ozc = rz - zc
+                ts = _first_root(1.0, rx * dx + ry * dy + ozc * dz,
+                                 rx * rx + ry * ry + ozc * ozc - r * r)
+                if top is not None:
+                    z = rz + ts * dz
+                    ts = jnp.where((z >= zc) if top else (z <= zc), ts, INF)
+                t = jnp.minimum(t, ts)
+            return t
+
+        for n, (kind, j, k) in enumerate(self._tests):
+            scalars = None
+            if kind != "aabb":  # the pose of a geom that may move, read before any branch
+                scalars = (ox - load(j, _CX), oy - load(j, _CY), oz - load(j, _CZ),
+                           load(j, _C), load(j, _S))
+
+            def update(carry, kind=kind, j=j, k=k, scalars=scalars):
+                t = test(kind, k, scalars)
+                closer = t < carry[0]
+                return jnp.where(closer, t, carry[0]), jnp.where(closer, j, carry[1])
+
+            if self.cull and kind != "plane":
+                word, bit = divmod(self._bit[n], 32)
+                on = (jax.lax.shift_right_logical(mask_ref[word], jnp.int32(bit)) & 1) != 0
+                best = jax.lax.cond(on, update, lambda carry: carry, best)
+            else:
+                best = update(best)
+        best_t, best_j = best
 
         # shading (FisheyeCamera._shade): the hit geom's row, gathered once per pixel
         found = best_t < INF
@@ -293,26 +372,34 @@ class FusedCamera:
             if with_hits:
                 outs += [jax.ShapeDtypeStruct((n,), jnp.float32),
                          jax.ShapeDtypeStruct((n,), jnp.int32)]
+            specs = [pl.BlockSpec((width,), lambda i: (0,)), lane, lane, lane]
+            if self.cull:  # each block's mask words
+                specs.append(pl.BlockSpec((self.mask_words,), lambda i: (i,)))
             return pl.pallas_call(
                 self._kernel, out_shape=tuple(outs), grid=(n // self.block,),
-                in_specs=[pl.BlockSpec((width,), lambda i: (0,)), lane, lane, lane],
-                out_specs=tuple([lane] * len(outs)), interpret=interpret,
+                in_specs=specs, out_specs=tuple([lane] * len(outs)), interpret=interpret,
                 compiler_params=params, name="fused_fisheye")
 
         return {False: call(False), True: call(True)}
 
+    def _run(self, with_hits, xpos, xmat, position, yaw):
+        d = jnp.asarray(self._dirs)
+        args = [self.table(xpos, xmat, position, yaw), d[:, 0], d[:, 1], d[:, 2]]
+        if self.cull:
+            args.append(self.cull_mask(xpos, jnp.asarray(position, jnp.float32), yaw))
+        outs = self._call[with_hits](*args)
+        if self.cull:  # back to pixel order
+            inverse = jnp.asarray(self._inverse)
+            return [x[inverse] for x in outs]
+        return [x[:self.num_rays] for x in outs]
+
     def render(self, xpos, xmat, position, yaw) -> jax.Array:
         """Colours (R, 3) float32 of one frame, in pixel order."""
-        d = jnp.asarray(self._dirs)
-        r, g, b = self._call[False](self.table(xpos, xmat, position, yaw), d[:, 0], d[:, 1],
-                                    d[:, 2])
-        return jnp.stack([r, g, b], axis=-1)[:self.num_rays]
+        r, g, b = self._run(False, xpos, xmat, position, yaw)
+        return jnp.stack([r, g, b], axis=-1)
 
     def cast(self, xpos, xmat, position, yaw):
         """(colours (R, 3), distance (R,) inf on a miss, MuJoCo geom id (R,) -1 on a miss)."""
-        d = jnp.asarray(self._dirs)
-        r, g, b, t, j = self._call[True](self.table(xpos, xmat, position, yaw), d[:, 0],
-                                         d[:, 1], d[:, 2])
-        n = self.num_rays
+        r, g, b, t, j = self._run(True, xpos, xmat, position, yaw)
         geom = jnp.where(j >= 0, jnp.asarray(self.geom_ids)[jnp.maximum(j, 0)], -1)
-        return jnp.stack([r, g, b], axis=-1)[:n], t[:n], geom[:n]
+        return jnp.stack([r, g, b], axis=-1), t, geom

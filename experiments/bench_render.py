@@ -12,7 +12,10 @@ the reference path (`RayCaster`, every ray against every geom, plus colour and s
 (`envs.raycast.CulledCaster`: per-frame culling of the upright boxes; the env's default on a
 CPU, while on an accelerator it renders on the reference path), "culled_caster" its
 distances alone, "culled_caster_min_passes" the same with each cell's candidates chosen by k
-min passes instead of `lax.top_k`, "mjx.ray" `mjx.ray`
+min passes instead of `lax.top_k`, "camera_fused" the fused Pallas camera
+(`envs.fused_camera.FusedCamera`: per-block azimuth culling, ray tests and shading in one
+kernel; blocks of 256 pixels, "camera_fused_b128" / "_b512" other blocks, "camera_fused_brute"
+without the culling), "mjx.ray" `mjx.ray`
 vmapped over the same rays and envs against the whole model with the robot's body excluded (MJX
 cannot restrict a ray to a geom subset; it tests the robot-free geoms plus the robot's, which
 are excluded). mjx.ray materialises rays x geoms per env, so it runs only up to
@@ -63,7 +66,7 @@ def poses(env, n: int, seed: int = 0):
 
 
 METHODS = ("camera", "caster", "camera_culled", "culled_caster", "culled_caster_min_passes",
-           "camera_fused", "camera_fused_b128", "camera_fused_b512", "mjx.ray")
+           "camera_fused", "camera_fused_b128", "camera_fused_b512", "camera_fused_brute", "mjx.ray")
 
 
 def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
@@ -120,12 +123,13 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
             d := passes.distance(xpos, xmat, pos, yaw)[0]), d, 0.0)
     from envs.camera import FisheyeCamera
 
-    for name, block in (("camera_fused", 256), ("camera_fused_b128", 128),
-                        ("camera_fused_b512", 512)):
+    for name, block, cull in (("camera_fused", 256, True), ("camera_fused_b128", 128, True),
+                              ("camera_fused_b512", 512, True),
+                              ("camera_fused_brute", 256, False)):
         if only is None and name != "camera_fused":
-            continue  # the other blocks are timed one at a time (--only, --isolate-s)
+            continue  # the variants are timed one at a time (--only, --isolate-s)
         fused = FisheyeCamera(env.mj_model, cam.caster.geom_ids, height, width, cam.fov_deg,
-                              method="fused", fused_block=block)
+                              method="fused", fused_block=block, fused_cull=cull)
         methods[name] = (lambda f: lambda pos, yaw: f.render(xpos, xmat, pos, yaw))(fused)
     if mjx_ray:
         robot = int(env.geometry.robot_body)

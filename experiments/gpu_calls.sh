@@ -173,7 +173,7 @@ fused)
   {
     echo "== tests/test_fused_camera.py on the GPU (compiled)"
     timeout 200 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py
-    for m in camera camera_fused camera_fused_b128 camera_fused_b512; do
+    for m in camera camera_fused camera_fused_b128 camera_fused_b512 camera_fused_brute; do
       echo "== bench_render 4096 $m"; timeout 75 python experiments/bench_render.py --scenes office \
         --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $m --json "$OUT/render_$m.json"
     done

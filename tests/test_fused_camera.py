@@ -64,23 +64,31 @@ def test_fused_camera_matches_mj_ray_and_the_reference(scene):
     close = np.all(np.abs(frames - ref) <= 0.5, axis=-1)
     assert np.mean(close) >= 0.995, np.mean(close)
     assert frames.std() > 10  # not a blank frame: walls, furniture and the floor's tiles
+    # the culling culls: a block tests fewer than half of the geoms, on average
+    assert cam.fused.cull
+    mask = np.asarray(cam.fused.cull_mask(xpos, origins[0], yaw[0])).view(np.uint32)
+    tested = sum(bin(int(w)).count("1") for w in mask) / (mask.size / cam.fused.mask_words)
+    assert tested < 0.5 * len(cam.fused._culled), (tested, len(cam.fused._culled))
 
 
 def test_fused_camera_block_sizes_agree_and_bad_input_is_refused():
-    """Every block size renders the same frame (the padding of the last block is cut off);
-    an unknown block size, an unknown method and a tilted geom are refused by name."""
+    """Every block size, with and without the culling, renders the same frame (the padding of
+    the last block is cut off); an unknown block size, an unknown method and a tilted geom are
+    refused by name."""
     env = envs.make("maze", image_height=20, image_width=24, camera_method="reference")
     model, cam = env.mj_model, env.camera
     data, origins, yaw = _poses(env, 2, seed=3)
     xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
     out = []
-    for block in (64, 512):  # 480 pixels: one partial block of 512, eight blocks of 64 less 32
+    # 480 pixels: one partial block of 512, eight blocks of 64 less 32
+    for block, cull in ((64, True), (512, True), (64, False)):
         fused = FusedCamera(model, cam.caster.geom_ids, cam.directions, cam.colours, BACKGROUND,
-                            FLOOR_TILE, block=block)
+                            FLOOR_TILE, block=block, cull=cull)
         out.append(np.asarray(jax.jit(jax.vmap(lambda o, y: fused.render(xpos, xmat, o, y)))(
             origins, yaw)))
     assert out[0].shape == (2, 480, 3)
-    np.testing.assert_allclose(out[0], out[1], atol=1e-3)
+    for other in out[1:]:
+        np.testing.assert_allclose(out[0], other, atol=1e-3)
     with pytest.raises(ValueError, match="block=100 is invalid; allowed: 64, 128"):
         FusedCamera(model, cam.caster.geom_ids, cam.directions, cam.colours, BACKGROUND,
                     FLOOR_TILE, block=100)
