@@ -175,7 +175,7 @@ fused)
     timeout 200 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py
     for m in camera camera_fused camera_fused_b128 camera_fused_b512 camera_fused_brute; do
       echo "== bench_render 4096 $m"; timeout 75 python experiments/bench_render.py --scenes office \
-        --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $m --json "$OUT/render_$m.json"
+        --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $m --json "$OUT/bench_render_$m.json"
     done
     echo "== bench_env 4096, reference and fused (the fusion autotuner off for the rangefinder)"
     XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 150 python \
