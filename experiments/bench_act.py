@@ -10,6 +10,12 @@ and a robot run it. The networks are the paper's (Table II: the GPU preset's siz
 initialised: latency does not depend on the weights. `jax.jit(...).lower(...).compile()` first,
 then the median of `--calls` timed calls, each blocked until its action is ready. The paper's
 figure is 2.85 ms per step on its robot computer.
+
+Besides that row ("pytree": the parameters passed as their pytrees, hundreds of arrays), each
+configuration is timed as "flat" (the agent's and the world model's parameters raveled into one
+vector each outside the timed loop, unraveled inside the compiled function, where the slices
+fuse: a deployed robot passes two arrays) and "dispatch" (the flat signature with a trivial
+body: what calling a compiled function costs on this host, with no device work).
 """
 
 from __future__ import annotations
@@ -47,22 +53,40 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
     def act(p, m, o, n, k):
         return trainer.act(p, m, o, k, deterministic=True, noise_model=n)[0]
 
-    t0 = time.perf_counter()
-    compiled = jax.jit(act).lower(params, model, obs, noise_model, jax.random.PRNGKey(0)).compile()
-    compile_s = time.perf_counter() - t0
+    from jax.flatten_util import ravel_pytree
+
+    flat_p, unravel_p = ravel_pytree(params)
+    flat_m, unravel_m = ravel_pytree(model)
+
+    def act_flat(fp, fm, o, n, k):
+        return act(unravel_p(fp), unravel_m(fm), o, n, k)
+
+    def dispatch_only(fp, fm, o, n, k):
+        return fp[:2] + fm[:1] + k[:1].astype(fp.dtype)
+
+    variants = {"pytree": (act, (params, model)), "flat": (act_flat, (flat_p, flat_m)),
+                "dispatch": (dispatch_only, (flat_p, flat_m))}
     keys = [jax.random.PRNGKey(i) for i in range(calls)]
-    jax.block_until_ready(compiled(params, model, obs, noise_model, keys[0]))
-    lat = []
-    for k in keys:
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(params, model, obs, noise_model, k))
-        lat.append(time.perf_counter() - t0)
-    return dict(algo=algo, height=height, width=width, encoder_dtype=encoder_dtype,
+    base = dict(algo=algo, height=height, width=width, encoder_dtype=encoder_dtype,
                 shield=bool(cfg.shield), shield_candidates=cfg.shield_candidates if cfg.shield
-                else 0, act_ms_median=1e3 * statistics.median(lat),
-                act_ms_p90=1e3 * sorted(lat)[int(0.9 * len(lat))], compile_s=compile_s,
-                calls=calls, device=str(jax.devices()[0].device_kind),
-                backend=jax.default_backend())
+                else 0, calls=calls, device=str(jax.devices()[0].device_kind),
+                backend=jax.default_backend(),
+                param_arrays=len(jax.tree.leaves((params, model))))
+    rows = []
+    for name, (fn, ps) in variants.items():
+        t0 = time.perf_counter()
+        compiled = jax.jit(fn).lower(*ps, obs, noise_model, keys[0]).compile()
+        compile_s = time.perf_counter() - t0
+        jax.block_until_ready(compiled(*ps, obs, noise_model, keys[0]))
+        lat = []
+        for k in keys:
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*ps, obs, noise_model, k))
+            lat.append(time.perf_counter() - t0)
+        rows.append(dict(base, variant=name, act_ms_median=1e3 * statistics.median(lat),
+                         act_ms_p90=1e3 * sorted(lat)[int(0.9 * len(lat))],
+                         compile_s=compile_s))
+    return rows
 
 
 def main(argv=None):
@@ -77,16 +101,18 @@ def main(argv=None):
     rows = []
     for algo in args.algos.split(","):
         for dtype in args.encoder_dtype.split(","):
-            rows.append(bench(algo, args.height, args.width, dtype, args.calls))
-            print(json.dumps(rows[-1]), flush=True)
+            for row in bench(algo, args.height, args.width, dtype, args.calls):
+                rows.append(row)
+                print(json.dumps(row), flush=True)
             if args.json:
                 with open(args.json, "w") as f:
                     json.dump(rows, f, indent=1)
-    print("\n| algo | image | encoder | shield (K) | act median | act p90 | paper |")
-    print("|---|---|---|---|---|---|---|")
+    print("\n| algo | image | encoder | shield (K) | parameters passed | act median | act p90 "
+          "| paper |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['algo']} | {r['height']}x{r['width']} | {r['encoder_dtype']} | "
-              f"{r['shield_candidates'] or 'off'} | {r['act_ms_median']:.2f} ms | "
+              f"{r['shield_candidates'] or 'off'} | {r['variant']} | {r['act_ms_median']:.2f} ms | "
               f"{r['act_ms_p90']:.2f} ms | 2.85 ms |")
     print(f"device: {rows[0]['device']} ({rows[0]['backend']})")
 
