@@ -172,15 +172,15 @@ fused)
   # process per method, and the env step at 4,096 envs with each
   {
     echo "== tests/test_fused_camera.py on the GPU (compiled)"
-    timeout 200 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py
+    timeout 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py
     for m in camera camera_fused camera_fused_b128 camera_fused_b512 camera_fused_brute; do
-      echo "== bench_render 4096 $m"; timeout 75 python experiments/bench_render.py --scenes office \
+      echo "== bench_render 4096 $m"; timeout 60 python experiments/bench_render.py --scenes office \
         --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $m --json "$OUT/bench_render_$m.json"
     done
     echo "== bench_env 4096, reference and fused (the fusion autotuner off for the rangefinder)"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 150 python \
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 140 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
-      --cameras reference,fused --json "$OUT/bench_env_4096.json"
+      --cameras fused,reference --json "$OUT/bench_env_4096.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 quick)
