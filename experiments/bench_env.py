@@ -109,6 +109,9 @@ def main(argv=None):
                         args.repeats, args.noise, camera)
             rows.append(row)
             print(json.dumps(row), flush=True)
+            if args.json:  # after every row: a later one may not finish in its time box
+                with open(args.json, "w") as f:
+                    json.dump(rows, f, indent=1)
     print("\n| scene | envs | camera | env steps/s | compile rollout (s) | render share |")
     print("|---|---|---|---|---|---|")
     for r in rows:
