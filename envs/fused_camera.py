@@ -72,12 +72,12 @@ class FusedCamera:
       block: pixels per kernel instance, one of `BLOCKS`.
       interpret: run through Pallas's interpreter; None: on the CPU only.
       cull: sort the pixels by azimuth into blocks (each a narrow wedge of directions seen from
-        the camera) and skip, per block and frame, every geom whose bounding circle lies
+        the camera) and skip, per block and frame, every geom whose footprint lies
         outside the block's wedge (the plane is always tested). The skip is uniform over a
         block, so no lane diverges; which geoms each block tests is one bit per geom, computed
         per frame in XLA (`cull_mask`). Exact: a ray can hit a geom only if its azimuth lies in
-        the angular interval of the geom's bounding circle. The colours are permuted back to
-        pixel order after the kernel.
+        the angular interval of the geom's footprint. The colours are permuted back to pixel
+        order after the kernel.
     """
 
     def __init__(self, model: mujoco.MjModel, geom_ids, directions: np.ndarray,
@@ -169,9 +169,13 @@ class FusedCamera:
         self.mask_words = max(1, 1 << max(0, int(np.ceil(np.log2(max(1, -(-len(self._culled)
                                                                         // 32)))))))
         j = np.asarray([self._tests[n][1] for n in self._culled], np.int64)
-        radius = np.where(types[j] == GEOM_BOX, np.hypot(size[j, 0], size[j, 1]), size[j, 0])
-        self._cull_ids = geom_ids[j]  # MuJoCo ids, to index geom_xpos
-        self._cull_radius = (radius * 1.001 + 1e-4).astype(np.float32)
+        self._cull_ids = geom_ids[j]  # MuJoCo ids, to index geom_xpos / geom_xmat
+        # footprints, a little enlarged: a box's half sizes (its exact footprint is culled, so
+        # a long wall is tested only by the blocks that look at it), the radius of a capsule
+        # or sphere
+        self._cull_box = types[j] == GEOM_BOX
+        self._cull_half = (np.where(self._cull_box[:, None], size[j, :2], size[j, :1])
+                           * 1.001 + 1e-4).astype(np.float32)
         # each block's wedge: the mid direction and half width of its rays' azimuths (the
         # smaller of the plain and the shifted-by-2 pi intervals: a block may straddle +-pi),
         # with a margin; blocks wider than pi / 4 (none at the built-in sizes) test every geom
@@ -182,8 +186,8 @@ class FusedCamera:
         lo = np.where(wrap, shifted.min(1), lo)
         hi = np.where(wrap, shifted.max(1), hi)
         mid, half = (lo + hi) / 2, (hi - lo) / 2 + 1e-3
-        self._wedge = np.stack([np.cos(mid), np.sin(mid), np.cos(half), np.sin(half),
-                                (half >= np.pi / 4).astype(np.float64)], 1).astype(np.float32)
+        self._wedge = np.stack([mid, half, (half >= np.pi / 4).astype(np.float64)],
+                               1).astype(np.float32)
 
     # ------------------------------------------------------------------ the per-frame table
     def table(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array
@@ -201,22 +205,40 @@ class FusedCamera:
                                   jnp.zeros(ROW - 5, jnp.float32)])
         return jnp.concatenate([header, rows.reshape(-1)])
 
-    def cull_mask(self, xpos: jax.Array, position: jax.Array, yaw: jax.Array) -> jax.Array:
+    def cull_mask(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array
+                  ) -> jax.Array:
         """(blocks x mask_words,) int32: bit b of word b // 32 of a block's words is set when the
-        b-th culled geom's bounding circle (seen from the camera at `position`, heading `yaw`)
-        overlaps the block's wedge of azimuths, or holds the camera."""
-        c = jnp.asarray(xpos, jnp.float32)[jnp.asarray(self._cull_ids)]
-        rx, ry = c[:, 0] - position[0], c[:, 1] - position[1]
-        cy, sy = jnp.cos(yaw), jnp.sin(yaw)
-        fx, fy = rx * cy + ry * sy, ry * cy - rx * sy  # camera frame
-        dist = jnp.sqrt(fx * fx + fy * fy)
-        rad = jnp.asarray(self._cull_radius)
-        sin_w = jnp.minimum(rad / jnp.maximum(dist, 1e-9), 1.0)
-        cos_w = jnp.sqrt(1.0 - sin_w * sin_w)
+        b-th culled geom's footprint (a box's rectangle, a capsule's or sphere's circle), seen
+        from the camera at `position` heading `yaw`, overlaps the block's wedge of azimuths, or
+        holds the camera."""
+        ids = jnp.asarray(self._cull_ids)
+        centre = jnp.asarray(xpos, jnp.float32)[ids, :2]
+        m = jnp.reshape(jnp.asarray(xmat, jnp.float32), (-1, 9))[ids]
+        c, s = m[:, 0], m[:, 3]  # each geom's yaw (upright)
+        hx, hy = jnp.asarray(self._cull_half[:, 0]), jnp.asarray(self._cull_half[:, -1])
+        rx, ry = centre[:, 0] - position[0], centre[:, 1] - position[1]  # camera -> centre
+        dist = jnp.sqrt(rx * rx + ry * ry)
+        # a box: the angles of its four corners about the direction to its centre (the camera
+        # outside the rectangle sees it under less than pi); a circle: +- asin(r / d)
+        spans = []
+        for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+            px = rx + sx * hx * c - sy * hy * s
+            py = ry + sx * hx * s + sy * hy * c
+            spans.append(jnp.arctan2(rx * py - ry * px, rx * px + ry * py))
+        box_lo = jnp.minimum(jnp.minimum(spans[0], spans[1]), jnp.minimum(spans[2], spans[3]))
+        box_hi = jnp.maximum(jnp.maximum(spans[0], spans[1]), jnp.maximum(spans[2], spans[3]))
+        circle = jnp.arcsin(jnp.minimum(hx / jnp.maximum(dist, 1e-9), 1.0))
+        box = jnp.asarray(self._cull_box)
+        lo = jnp.where(box, box_lo, -circle)
+        hi = jnp.where(box, box_hi, circle)
+        lx, ly = -rx * c - ry * s, rx * s - ry * c  # the camera in the geom's frame
+        inside = jnp.where(box, (jnp.abs(lx) <= hx) & (jnp.abs(ly) <= hy), dist <= hx)
+        phi = jnp.arctan2(ry, rx) - yaw  # the centre's azimuth in the camera frame
         w = jnp.asarray(self._wedge)
-        cos_angle = (fx[None] * w[:, 0:1] + fy[None] * w[:, 1:2]) / jnp.maximum(dist, 1e-9)[None]
-        threshold = w[:, 2:3] * cos_w[None] - w[:, 3:4] * sin_w[None]  # cos(half + width)
-        on = (cos_angle >= threshold - 1e-6) | (dist <= rad)[None] | (w[:, 4:5] > 0.5)
+        gap = jnp.mod(w[:, 0:1] - phi[None] + np.pi, 2 * np.pi) - np.pi  # (blocks, geoms)
+        half = w[:, 1:2]
+        on = (((gap + half >= lo[None] - 1e-4) & (gap - half <= hi[None] + 1e-4))
+              | inside[None] | (w[:, 2:3] > 0.5))
         nb, ng = on.shape
         bits = jnp.zeros((nb, self.mask_words * 32), jnp.uint32).at[:, :ng].set(
             on.astype(jnp.uint32))
@@ -386,7 +408,7 @@ class FusedCamera:
         d = jnp.asarray(self._dirs)
         args = [self.table(xpos, xmat, position, yaw), d[:, 0], d[:, 1], d[:, 2]]
         if self.cull:
-            args.append(self.cull_mask(xpos, jnp.asarray(position, jnp.float32), yaw))
+            args.append(self.cull_mask(xpos, xmat, jnp.asarray(position, jnp.float32), yaw))
         outs = self._call[with_hits](*args)
         if self.cull:  # back to pixel order
             inverse = jnp.asarray(self._inverse)

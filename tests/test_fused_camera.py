@@ -66,7 +66,7 @@ def test_fused_camera_matches_mj_ray_and_the_reference(scene):
     assert frames.std() > 10  # not a blank frame: walls, furniture and the floor's tiles
     # the culling culls: a block tests fewer than half of the geoms, on average
     assert cam.fused.cull
-    mask = np.asarray(cam.fused.cull_mask(xpos, origins[0], yaw[0])).view(np.uint32)
+    mask = np.asarray(cam.fused.cull_mask(xpos, xmat, origins[0], yaw[0])).view(np.uint32)
     tested = sum(bin(int(w)).count("1") for w in mask) / (mask.size / cam.fused.mask_words)
     assert tested < 0.5 * len(cam.fused._culled), (tested, len(cam.fused._culled))
 
