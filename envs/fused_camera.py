@@ -42,7 +42,7 @@ _EPS = 1e-9
 ROW = 16  # floats per geom row of the per-frame table (and the header's length)
 # row fields: centre x y z, cos and sin of the yaw, half sizes x y z, type, colour r g b, floor
 _CX, _CY, _CZ, _C, _S, _HX, _HY, _HZ, _TYPE, _R, _G, _B, _FLOOR = range(13)
-BLOCKS = (64, 128, 256, 512, 1024)
+BLOCKS = (64, 128, 256, 512, 1024, 2048, 4096, 8192)
 
 
 def _recip(d):

@@ -14,8 +14,9 @@ CPU, while on an accelerator it renders on the reference path), "culled_caster" 
 distances alone, "culled_caster_min_passes" the same with each cell's candidates chosen by k
 min passes instead of `lax.top_k`, "camera_fused" the fused Pallas camera
 (`envs.fused_camera.FusedCamera`: per-block azimuth culling, ray tests and shading in one
-kernel; blocks of 256 pixels, "camera_fused_b128" / "_b512" other blocks, "camera_fused_brute"
-without the culling), "mjx.ray" `mjx.ray`
+kernel; blocks of 256 pixels, "camera_fused_b128" / "_b512" / "_b1024" / "_b4096" other
+blocks, "camera_fused_brute" without the culling; on the CPU it runs through Pallas's
+interpreter), "mjx.ray" `mjx.ray`
 vmapped over the same rays and envs against the whole model with the robot's body excluded (MJX
 cannot restrict a ray to a geom subset; it tests the robot-free geoms plus the robot's, which
 are excluded). mjx.ray materialises rays x geoms per env, so it runs only up to
@@ -66,7 +67,8 @@ def poses(env, n: int, seed: int = 0):
 
 
 METHODS = ("camera", "caster", "camera_culled", "culled_caster", "culled_caster_min_passes",
-           "camera_fused", "camera_fused_b128", "camera_fused_b512", "camera_fused_brute", "mjx.ray")
+           "camera_fused", "camera_fused_b128", "camera_fused_b512", "camera_fused_b1024",
+           "camera_fused_b4096", "camera_fused_brute", "mjx.ray")
 
 
 def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
@@ -124,7 +126,8 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
     from envs.camera import FisheyeCamera
 
     for name, block, cull in (("camera_fused", 256, True), ("camera_fused_b128", 128, True),
-                              ("camera_fused_b512", 512, True),
+                              ("camera_fused_b512", 512, True), ("camera_fused_b1024", 1024, True),
+                              ("camera_fused_b4096", 4096, True),
                               ("camera_fused_brute", 256, False)):
         if only is None and name != "camera_fused":
             continue  # the variants are timed one at a time (--only, --isolate-s)
