@@ -167,23 +167,26 @@ bench)
   } > "$OUT/log.txt" 2>&1
   ;;
 fused)
-  # the fused camera (envs.fused_camera): its exactness test with the kernel compiled by Triton
-  # (pytest's wheel carried), then frames/s against the reference camera in the same call, one
-  # process per method (their rows merged into one JSON after each), the env step at 4,096
-  # envs with each, and the deployed step with its parameters passed three ways
+  # the fused camera (envs.fused_camera), most important first: its exactness test with the
+  # kernel compiled by Triton (pytest's wheel carried); frames/s of it and of the reference
+  # camera, one process per method (their rows merged into one JSON after each); the env step
+  # at 4,096 envs with it; other blocks and no culling; the deployed step
+  render_row() {
+    echo "== bench_render 4096 $1"; timeout 60 python experiments/bench_render.py --scenes office \
+      --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $1 --json "/tmp/fr/$1.json"
+    python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/fr/*.json')) for r in json.load(open(f))], open('$OUT/bench_render.json','w'), indent=1)"
+  }
   {
     echo "== tests/test_fused_camera.py on the GPU (compiled)"
     timeout 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py
     mkdir -p /tmp/fr
-    for m in camera camera_fused camera_fused_brute camera_fused_b128 camera_fused_b512; do
-      echo "== bench_render 4096 $m"; timeout 60 python experiments/bench_render.py --scenes office \
-        --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $m --json "/tmp/fr/$m.json"
-      python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/fr/*.json')) for r in json.load(open(f))], open('$OUT/bench_render.json','w'), indent=1)"
-    done
-    echo "== bench_env 4096, fused and reference (the fusion autotuner off for the rangefinder)"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 140 python \
+    render_row camera_fused
+    render_row camera
+    echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
-      --cameras fused,reference --json "$OUT/bench_env_4096.json"
+      --cameras fused --json "$OUT/bench_env_4096.json"
+    for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
     echo "== bench_act"; timeout 60 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32 --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
