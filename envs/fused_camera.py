@@ -166,8 +166,8 @@ class FusedCamera:
         # test order
         self._culled = [n for n, (kind, _, _) in enumerate(self._tests) if kind != "plane"]
         self._bit = {n: b for b, n in enumerate(self._culled)}
-        self.mask_words = max(1, 1 << max(0, int(np.ceil(np.log2(max(1, -(-len(self._culled)
-                                                                        // 32)))))))
+        words = max(1, -(-len(self._culled) // 32))
+        self.mask_words = 1 << (words - 1).bit_length()  # a power of two, as Triton wants
         j = np.asarray([self._tests[n][1] for n in self._culled], np.int64)
         self._cull_ids = geom_ids[j]  # MuJoCo ids, to index geom_xpos / geom_xmat
         # footprints, a little enlarged: a box's half sizes (its exact footprint is culled, so
@@ -178,7 +178,8 @@ class FusedCamera:
                            * 1.001 + 1e-4).astype(np.float32)
         # each block's wedge: the mid direction and half width of its rays' azimuths (the
         # smaller of the plain and the shifted-by-2 pi intervals: a block may straddle +-pi),
-        # with a margin; blocks wider than pi / 4 (none at the built-in sizes) test every geom
+        # with a margin; a block whose half width reaches pi / 4 (a small image in large
+        # blocks) tests every geom
         az = np.arctan2(d[:, 1], d[:, 0]).reshape(nblocks, self.block).astype(np.float64)
         lo, hi = az.min(1), az.max(1)
         shifted = np.where(az < 0, az + 2 * np.pi, az)
