@@ -63,11 +63,13 @@ class FisheyeCamera:
 
     def __init__(self, model: mujoco.MjModel, geom_ids, height: int, width: int, fov_deg: float,
                  mount_height: float | None = None, method: str = "reference",
-                 fused_block: int = 256, fused_cull: bool = True):
+                 fused_block: int | None = None, fused_cull: bool = True):
         """`method`: one of `CAMERA_METHODS`. "culled" needs `mount_height`, the camera's fixed
         height over the floor; images of fewer than `CulledCaster.MIN_RAYS` pixels take the
         reference path even then, since brute force costs less there. `fused_block`: pixels per
-        instance of the fused kernel; `fused_cull`: its per-block azimuth culling (exact)."""
+        instance of the fused kernel (None: 4,096 on the CPU, whose interpreter runs a block per
+        loop iteration and was fastest there at 4,096 (BENCHMARKS.md), 256 elsewhere);
+        `fused_cull`: its per-block azimuth culling (exact)."""
         if method not in CAMERA_METHODS:
             raise ValueError(f"method={method!r} is invalid; allowed: {', '.join(CAMERA_METHODS)}")
         if method == "culled" and mount_height is None:
@@ -85,6 +87,8 @@ class FisheyeCamera:
         if method == "fused":
             from envs.fused_camera import FusedCamera
 
+            if fused_block is None:
+                fused_block = 4096 if jax.default_backend() == "cpu" else 256
             self.fused = FusedCamera(model, geom_ids, self.directions, self.colours, BACKGROUND,
                                      FLOOR_TILE, block=fused_block, cull=fused_cull)
         self.method = method if method != "culled" or use else "reference"

@@ -35,8 +35,13 @@ def test_fused_camera_matches_mj_ray_and_the_reference(scene):
     distance within 1e-3 m where it is the same; the colours within 0.5 of the reference
     camera's (RayCaster + FisheyeCamera._shade) on >= 99.5 % of pixels."""
     env = envs.make(scene, image_height=48, image_width=64, camera_method="fused")
-    cam, model = env.camera, env.mj_model
-    assert cam.method == "fused" and cam.fused is not None and cam.culled is None
+    assert env.camera.method == "fused" and env.camera.fused is not None
+    assert env.camera.culled is None
+    # blocks of 256 pixels (the GPU's default; the CPU's, 4,096, would make one block of this
+    # small image, which culls nothing): twelve wedges of at most 30 degrees
+    model = env.mj_model
+    cam = FisheyeCamera(model, env.camera.caster.geom_ids, 48, 64, env.camera.fov_deg,
+                        method="fused", fused_block=256)
     data, origins, yaw = _poses(env, 4, seed=7)
     xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
     rgb, t, geom = map(np.asarray, jax.jit(jax.vmap(
