@@ -53,9 +53,9 @@ def rotate_yaw(vectors: jax.Array, yaw: jax.Array) -> jax.Array:
 CAMERA_METHODS = ("reference", "culled", "fused")
 """How `FisheyeCamera` renders: "reference" (`RayCaster`: every ray against every geom, then the
 shading, in XLA), "culled" (`CulledCaster`: per-frame culling of the upright boxes, then the same
-shading) and "fused" (`envs.fused_camera.FusedCamera`: pixels sorted by azimuth into blocks, each block
-testing only the geoms whose footprints overlap its wedge, the nearest hit and the shading
-in one Pallas kernel; CUDA GPUs, or interpreted on the CPU)."""
+shading) and "fused" (`envs.fused_camera.FusedCamera`: pixels sorted by azimuth into blocks,
+each block testing only the geoms whose footprints overlap its wedge, the nearest hit and the
+shading in one Pallas kernel; CUDA GPUs, or interpreted on the CPU)."""
 
 
 class FisheyeCamera:
