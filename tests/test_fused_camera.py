@@ -110,3 +110,20 @@ def test_fused_camera_block_sizes_agree_and_bad_input_is_refused():
     with pytest.raises(ValueError, match="geom 'leaning' can tilt"):
         FusedCamera(tilted, [0, 1], cam.directions, np.zeros((2, 3), np.float32), BACKGROUND,
                     FLOOR_TILE)
+
+
+def test_env_observations_with_the_fused_camera():
+    """An env built with camera_method="fused" (its default block on this backend) observes
+    what the reference camera's env observes: the same uint8 stacks after reset and a step, the
+    pixel noise included, but for rounding at a quantisation boundary."""
+    images = {}
+    for method in ("fused", "reference"):
+        env = envs.AutoReset(envs.make("canteen", image_height=16, image_width=20,
+                                       camera_method=method))
+        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 4))
+        state = jax.jit(jax.vmap(env.step))(state, np.full((4, 2), 0.5, np.float32))
+        images[method] = np.asarray(state.obs["image"]).astype(np.int16)
+    assert images["fused"].shape == (4, 3, 16, 20, 3)
+    diff = np.abs(images["fused"] - images["reference"])
+    assert diff.max() <= 1 and np.mean(diff == 0) >= 0.99
+    assert images["fused"].std() > 10
