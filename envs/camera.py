@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from envs.raycast import GEOM_PLANE, CulledCaster, RayCaster
+from envs.shading import shading, tile_parity
 
 BACKGROUND = np.array([196.0, 204.0, 214.0], np.float32)  # ceiling / beyond the walls
 FLOOR_TILE = 0.5  # metres; a chequered floor gives vision a sense of motion and distance
@@ -115,11 +116,7 @@ class FisheyeCamera:
         normal = self.caster.normal(xpos, xmat, point, geom)
         g = jnp.maximum(geom, 0)
         colour = jnp.asarray(self.colours)[g]
-        # chequered floor: alternate tiles 15 % lighter / darker
-        tile = (jnp.floor(point[:, 0] / FLOOR_TILE) + jnp.floor(point[:, 1] / FLOOR_TILE)) % 2
         on_floor = jnp.asarray(self.is_plane)[g]
-        colour = colour * jnp.where(on_floor, 0.85 + 0.3 * tile, 1.0)[:, None]
-        # headlight shading (faces turned away are darker) and distance falloff
-        facing = jnp.abs(jnp.sum(normal * dirs, axis=-1))
-        light = (0.35 + 0.65 * facing) / (1.0 + (t / 8.0) ** 2)
+        parity = tile_parity(point[:, 0], point[:, 1], FLOOR_TILE)
+        light = shading(jnp.abs(jnp.sum(normal * dirs, axis=-1)), t, on_floor, parity)
         return jnp.where(found[:, None], colour * light[:, None], jnp.asarray(BACKGROUND))

@@ -35,30 +35,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs.raycast import (GEOM_BOX, GEOM_CAPSULE, GEOM_PLANE, GEOM_SPHERE, INF, SUPPORTED,
-                          _upright_geoms)
+from envs.raycast import (GEOM_BOX, GEOM_CAPSULE, GEOM_PLANE, GEOM_SPHERE, INF, SUPPORTED, _capsule,
+                          _local_normal, _plane, _recip, _slab, _sphere, _upright_geoms)
+from envs.shading import shading, tile_parity
 
-_EPS = 1e-9
 ROW = 16  # floats per geom row of the per-frame table (and the header's length)
 # row fields: centre x y z, cos and sin of the yaw, half sizes x y z, type, colour r g b, floor
 _CX, _CY, _CZ, _C, _S, _HX, _HY, _HZ, _TYPE, _R, _G, _B, _FLOOR = range(13)
 BLOCKS = (64, 128, 256, 512, 1024, 2048, 4096, 8192)
-
-
-def _recip(d):
-    """The reference's guarded reciprocal (`envs.raycast._slab`)."""
-    return 1.0 / jnp.where(jnp.abs(d) < _EPS, _EPS, d)
-
-
-def _first_root(a, b, c):
-    """`envs.raycast._quadratic_first`: the smallest t >= 0 of a t^2 + 2 b t + c = 0, or inf."""
-    disc = b * b - a * c
-    root = jnp.sqrt(jnp.maximum(disc, 0.0))
-    inv_a = 1.0 / jnp.where(jnp.abs(a) < _EPS, _EPS, a)
-    t0 = (-b - root) * inv_a
-    t1 = (-b + root) * inv_a
-    t = jnp.where(t0 >= 0, t0, t1)
-    return jnp.where((disc >= 0) & (t >= 0), t, INF)
 
 
 class FusedCamera:
@@ -257,7 +241,6 @@ class FusedCamera:
         dx = cyaw * ux - syaw * uy
         dy = syaw * ux + cyaw * uy
         ix, iy, iz = _recip(dx), _recip(dy), _recip(dz)
-        a_xy = dx * dx + dy * dy  # the capsules' quadratic coefficient
         best = (jnp.full(dx.shape, INF, jnp.float32), jnp.full(dx.shape, -1, jnp.int32))
 
         def load(j, field):
@@ -274,43 +257,15 @@ class FusedCamera:
                     tn = jnp.maximum(tn, jnp.minimum(t1, t2))
                     tf = jnp.minimum(tf, jnp.maximum(t1, t2))
                 return jnp.where((tf >= tn) & (tf >= 0), jnp.where(tn >= 0, tn, tf), INF)
+            # the reference's own tests (envs.raycast), on one geom of static half sizes `k`
             rx, ry, rz, c, s = scalars
+            size = np.asarray(k, np.float32)
             if kind in ("box", "plane"):  # upright: the local frame is the yaw
                 lo = (rx * c + ry * s, ry * c - rx * s, rz)
                 ld = (dx * c + dy * s, dy * c - dx * s, dz)
-                if kind == "plane":
-                    t = -lo[2] / jnp.where(jnp.abs(dz) < _EPS, -_EPS, dz)
-                    hit = (dz < -_EPS) & (t >= 0)
-                    for i in range(2):
-                        if k[i] > 0:
-                            hit &= jnp.abs(lo[i] + t * ld[i]) <= k[i]
-                    return jnp.where(hit, t, INF)
-                tn, tf = -INF, INF
-                for i, (h, inv) in enumerate(zip(k, (_recip(ld[0]), _recip(ld[1]), iz))):
-                    t1 = (-h - lo[i]) * inv
-                    t2 = (h - lo[i]) * inv
-                    tn = jnp.maximum(tn, jnp.minimum(t1, t2))
-                    tf = jnp.minimum(tf, jnp.maximum(t1, t2))
-                return jnp.where((tf >= tn) & (tf >= 0), jnp.where(tn >= 0, tn, tf), INF)
+                return (_slab if kind == "box" else _plane)(size, lo, ld)
             # capsule, sphere: symmetric about the vertical axis, world x, y as local
-            r = k[0]
-            if kind == "capsule":
-                h = k[1]
-                t = _first_root(a_xy, rx * dx + ry * dy, rx * rx + ry * ry - r * r)
-                t = jnp.where(jnp.abs(rz + t * dz) <= h, t, INF)
-                caps = ((h, True), (-h, False))
-            else:
-                t = jnp.full(dx.shape, INF, jnp.float32)
-                caps = ((0.0, None),)
-            for zc, top in caps:
-                ozc = rz - zc
-                ts = _first_root(1.0, rx * dx + ry * dy + ozc * dz,
-                                 rx * rx + ry * ry + ozc * ozc - r * r)
-                if top is not None:
-                    z = rz + ts * dz
-                    ts = jnp.where((z >= zc) if top else (z <= zc), ts, INF)
-                t = jnp.minimum(t, ts)
-            return t
+            return (_capsule if kind == "capsule" else _sphere)(size, (rx, ry, rz), (dx, dy, dz))
 
         for n, (kind, j, k) in enumerate(self._tests):
             scalars = None
@@ -343,29 +298,10 @@ class FusedCamera:
         c, s = row(_C), row(_S)
         rx, ry, rz = px - row(_CX), py - row(_CY), pz - row(_CZ)
         lx, ly, lz = rx * c + ry * s, ry * c - rx * s, rz
-        hx, hy, hz = row(_HX), row(_HY), row(_HZ)
-        gtype = row(_TYPE)
-        # envs.raycast._local_normal, then |n . d| in the geom frame
-        n0 = jnp.abs(lx) / jnp.maximum(hx, _EPS)
-        n1 = jnp.abs(ly) / jnp.maximum(hy, _EPS)
-        n2 = jnp.abs(lz) / jnp.maximum(hz, _EPS)
-        ax0 = (n0 >= n1) & (n0 >= n2)
-        ax1 = ~ax0 & (n1 >= n2)
-        ax2 = ~ax0 & ~ax1
-        box = (jnp.where(ax0, jnp.sign(lx), 0.0), jnp.where(ax1, jnp.sign(ly), 0.0),
-               jnp.where(ax2, jnp.sign(lz), 0.0))
-        cap = (lx, ly, lz - jnp.minimum(jnp.maximum(lz, -hy), hy))
-        is_box, is_cap = gtype == GEOM_BOX, gtype == GEOM_CAPSULE
-        is_sph = gtype == GEOM_SPHERE
-        n = [jnp.where(is_box, box[i], jnp.where(is_cap, cap[i], jnp.where(
-            is_sph, (lx, ly, lz)[i], 1.0 if i == 2 else 0.0))) for i in range(3)]
-        norm = jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), _EPS)
-        ldx, ldy = dx * c + dy * s, dy * c - dx * s
-        facing = jnp.abs(n[0] * ldx + n[1] * ldy + n[2] * dz) / norm
-        tile_sum = jnp.floor(px / self._tile) + jnp.floor(py / self._tile)
-        tile = tile_sum - 2.0 * jnp.floor(tile_sum * 0.5)
-        scale = jnp.where(row(_FLOOR) > 0.5, 0.85 + 0.3 * tile, 1.0)
-        light = (0.35 + 0.65 * facing) / (1.0 + (t / 8.0) ** 2) * scale
+        n = _local_normal((lx, ly, lz), (row(_HX), row(_HY), row(_HZ)), row(_TYPE))
+        ldx, ldy = dx * c + dy * s, dy * c - dx * s  # |n . d| in the geom frame
+        facing = jnp.abs(n[0] * ldx + n[1] * ldy + n[2] * dz)
+        light = shading(facing, t, row(_FLOOR) > 0.5, tile_parity(px, py, self._tile))
         for ref, field, bg in zip((r_ref, g_ref, b_ref), (_R, _G, _B), self._background):
             ref[...] = jnp.where(found, row(field) * light, bg)
         if hit_refs:

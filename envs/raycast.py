@@ -66,6 +66,11 @@ def _dirs_upright(xmat, ids, dirs):
     return [dx * c[None] + dy * s[None], dy * c[None] - dx * s[None], dz]
 
 
+def _recip(d):
+    """1 / d, with |d| < eps taken as eps (a ray parallel to a slab never crosses it)."""
+    return 1.0 / jnp.where(jnp.abs(d) < _EPS, _EPS, d)
+
+
 def _slab(size, o, d):
     """Ray-box distance by the slab method; half sizes (..., 3) of G boxes ((G, 3), or any
     shape broadcasting against the per-axis arrays), o (G,) per axis, d (R, G) or (R, 1) per
@@ -74,7 +79,7 @@ def _slab(size, o, d):
     tf = INF
     for i in range(3):
         s = size[..., i]
-        inv = 1.0 / jnp.where(jnp.abs(d[i]) < _EPS, _EPS, d[i])
+        inv = _recip(d[i])
         t1 = (-s - o[i]) * inv
         t2 = (s - o[i]) * inv
         tn = jnp.maximum(tn, jnp.minimum(t1, t2))
@@ -126,7 +131,7 @@ def _plane(size, o, d):
     t = -o[2] / jnp.where(jnp.abs(d[2]) < _EPS, -_EPS, d[2])
     hit = (d[2] < -_EPS) & (t >= 0)  # only the front face (+z side) is solid, as in MuJoCo
     for i in range(2):
-        s = size[:, i]
+        s = size[..., i]
         hit &= (s <= 0) | (jnp.abs(o[i] + t * d[i]) <= s)
     return jnp.where(hit, t, INF)
 

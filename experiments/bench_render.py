@@ -129,7 +129,7 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
                               ("camera_fused_b512", 512, True), ("camera_fused_b1024", 1024, True),
                               ("camera_fused_b4096", 4096, True),
                               ("camera_fused_brute", 256, False)):
-        if only is None and name != "camera_fused":
+        if name != (only or "camera_fused"):
             continue  # the variants are timed one at a time (--only, --isolate-s)
         fused = FisheyeCamera(env.mj_model, cam.caster.geom_ids, height, width, cam.fov_deg,
                               method="fused", fused_block=block, fused_cull=cull)
