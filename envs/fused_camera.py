@@ -319,8 +319,8 @@ class FusedCamera:
                              f"interpreted on the CPU; backend {backend!r} is not supported: "
                              f"use the reference camera")
         params = None
-        if not interpret and self.num_warps is not None:
-            from jax.experimental.pallas import triton as plgpu
+        if not interpret:  # Triton's parameters name the backend (not Mosaic GPU's, which
+            from jax.experimental.pallas import triton as plgpu  # some jax versions default to)
             params = plgpu.CompilerParams(num_warps=self.num_warps)
         n = self._dirs.shape[0]
         width = ROW * (self.geom_ids.size + 1)

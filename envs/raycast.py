@@ -92,7 +92,10 @@ def _quadratic_first(a, b, c):
     """Smallest t >= 0 solving a t^2 + 2 b t + c = 0, inf when none."""
     disc = b * b - a * c
     root = jnp.sqrt(jnp.maximum(disc, 0.0))
-    inv_a = 1.0 / jnp.where(jnp.abs(a) < _EPS, _EPS, a)
+    if isinstance(a, (int, float)):  # a unit direction's sphere: no select of constants
+        inv_a = 1.0 / max(abs(a), _EPS)  # (Pallas's Triton lowering cannot divide by one)
+    else:
+        inv_a = 1.0 / jnp.where(jnp.abs(a) < _EPS, _EPS, a)
     t0 = (-b - root) * inv_a
     t1 = (-b + root) * inv_a
     t = jnp.where(t0 >= 0, t0, t1)

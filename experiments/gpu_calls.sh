@@ -178,7 +178,9 @@ fused)
   }
   {
     echo "== tests/test_fused_camera.py on the GPU (compiled)"
-    timeout 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py
+    # (JAX_PLATFORMS=cuda: tests/conftest.py otherwise pins the CPU, as session 9 found)
+    JAX_PLATFORMS=cuda timeout 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py \
+      -k "not lowers"
     mkdir -p /tmp/fr
     render_row camera_fused
     render_row camera

@@ -127,3 +127,29 @@ def test_env_observations_with_the_fused_camera():
     diff = np.abs(images["fused"] - images["reference"])
     assert diff.max() <= 1 and np.mean(diff == 0) >= 0.99
     assert images["fused"].std() > 10
+
+
+@pytest.mark.parametrize("scene", envs.registered())
+def test_fused_kernel_lowers_to_triton_for_cuda(scene, monkeypatch):
+    """The kernel as a CUDA GPU compiles it (Pallas's Triton lowering), lowered here on the CPU
+    through jax.export for the "cuda" platform: every op of every geom test, the culling's
+    branches and the shading must have a Triton lowering (session 9's first GPU call failed at
+    a division that the interpreter accepts). Compiling the Triton IR to PTX is left to the GPU;
+    `gpu_calls.sh fused` runs this file's other tests there, compiled."""
+    from jax import export
+
+    env = envs.make(scene, image_height=16, image_width=20, camera_method="reference")
+    cam = env.camera
+    data, origins, yaw = _poses(env, 2, seed=1)
+    xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    for cull, hits in ((True, True), (False, False)):
+        fused = FusedCamera(env.mj_model, cam.caster.geom_ids, cam.directions, cam.colours,
+                            BACKGROUND, FLOOR_TILE, block=64, cull=cull, interpret=False)
+        fn = fused.cast if hits else fused.render
+        exported = export.export(
+            jax.jit(jax.vmap(lambda o, y: fn(xpos, xmat, o, y))), platforms=["cuda"],
+            disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(
+            origins, yaw)
+        module = exported.mlir_module()
+        assert "__gpu$xla.gpu.triton" in module and 'name = "fused_fisheye"' in module
