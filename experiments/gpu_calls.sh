@@ -189,8 +189,8 @@ fused)
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
       --cameras fused --json "$OUT/bench_env_4096.json"
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
-    echo "== bench_act"; timeout 60 python experiments/bench_act.py --algos eirm \
-      --encoder-dtype float32 --json "$OUT/bench_act.json"
+    echo "== bench_act"; timeout 75 python experiments/bench_act.py --algos eirm \
+      --encoder-dtype float32,bfloat16 --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 quick)
