@@ -1,7 +1,7 @@
 """The deployed step (issue 12): the act function at batch 1, compiled ahead of time.
 
     python experiments/bench_act.py [--algos eirm,sac] [--height 128 --width 160]
-        [--encoder-dtype float32,bfloat16] [--calls 500] [--json out.json]
+        [--encoder-dtype float32,bfloat16] [--calls 500] [--json out.json] [--profile DIR]
 
 One observation (the three stacked frames and the noisy state) goes through the encoder, the
 actor and, for the eirm family, the world-model ensemble's monitor over the shield's K
@@ -16,6 +16,10 @@ configuration is timed as "flat" (the agent's and the world model's parameters r
 vector each outside the timed loop, unraveled inside the compiled function, where the slices
 fuse: a deployed robot passes two arrays) and "dispatch" (the flat signature with a trivial
 body: what calling a compiled function costs on this host, with no device work).
+
+With `--profile DIR` the "flat" step is also traced over 10 calls (experiments.profiling): the
+device busy time and kernel launches per call and its top kernels, each named back to the
+source lines it was fused from, so that a step above its target shows where its time goes.
 """
 
 from __future__ import annotations
@@ -34,8 +38,11 @@ from eirm_jax.config import GPU_PRESET, TrainConfig, resolve  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
+PROFILED_CALLS = 10
+
+
 def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
-          scene: str = "office") -> dict:
+          scene: str = "office", profile_dir: str | None = None) -> list[dict]:
     net = {k: GPU_PRESET[k] for k in ("channels", "latent_size", "hidden_sizes", "model_hidden",
                                       "kernel_size")}
     cfg, _ = resolve(TrainConfig(scene=scene, algo=algo, num_envs=1, image_height=height,
@@ -86,6 +93,20 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
         rows.append(dict(base, variant=name, act_ms_median=1e3 * statistics.median(lat),
                          act_ms_p90=1e3 * sorted(lat)[int(0.9 * len(lat))],
                          compile_s=compile_s))
+        if profile_dir and name == "flat":
+            from experiments.profiling import profile
+
+            def repeated(*a):
+                return [compiled(*a) for _ in range(PROFILED_CALLS)]
+
+            tag = f"{algo}_{encoder_dtype}_{height}x{width}"
+            summary, _ = profile(repeated, (*ps, obs, noise_model, keys[0]),
+                                 os.path.join(profile_dir, tag),
+                                 hlo_dir=os.path.join(profile_dir, "hlo"), module="jit_act_flat")
+            summary.update(calls=PROFILED_CALLS,
+                           busy_ms_per_call=summary["busy_ms"] / PROFILED_CALLS,
+                           launches_per_call=summary["launches"] / PROFILED_CALLS)
+            rows[-1]["profile"] = summary
     return rows
 
 
@@ -97,11 +118,19 @@ def main(argv=None):
     p.add_argument("--encoder-dtype", default="float32,bfloat16")
     p.add_argument("--calls", type=int, default=500)
     p.add_argument("--json", default=None)
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help=f"also trace {PROFILED_CALLS} calls of the flat step under DIR and "
+                        "report its top device kernels (XLA profiler)")
     args = p.parse_args(argv)
+    if args.profile:  # before the first computation of this process
+        from experiments.profiling import dump_hlo
+
+        dump_hlo(os.path.join(args.profile, "hlo"))
     rows = []
     for algo in args.algos.split(","):
         for dtype in args.encoder_dtype.split(","):
-            for row in bench(algo, args.height, args.width, dtype, args.calls):
+            for row in bench(algo, args.height, args.width, dtype, args.calls,
+                             profile_dir=args.profile):
                 rows.append(row)
                 print(json.dumps(row), flush=True)
             if args.json:
@@ -115,6 +144,14 @@ def main(argv=None):
               f"{r['shield_candidates'] or 'off'} | {r['variant']} | {r['act_ms_median']:.2f} ms | "
               f"{r['act_ms_p90']:.2f} ms | 2.85 ms |")
     print(f"device: {rows[0]['device']} ({rows[0]['backend']})")
+    from experiments.profiling import print_profile
+
+    for r in rows:
+        if "profile" in r:
+            pr = r["profile"]
+            print_profile(pr, f"{r['algo']} {r['encoder_dtype']} act step ({pr['calls']} calls: "
+                              f"{pr['busy_ms_per_call']:.3f} ms busy and "
+                              f"{pr['launches_per_call']:.0f} launches a call)")
 
 
 if __name__ == "__main__":

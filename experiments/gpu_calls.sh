@@ -190,7 +190,7 @@ fused)
       --cameras fused --json "$OUT/bench_env_4096.json"
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
     echo "== bench_act"; timeout 75 python experiments/bench_act.py --algos eirm \
-      --encoder-dtype float32,bfloat16 --json "$OUT/bench_act.json"
+      --encoder-dtype float32,bfloat16 --profile /tmp/actprof --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 quick)
