@@ -177,20 +177,20 @@ fused)
     python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/fr/*.json')) for r in json.load(open(f))], open('$OUT/bench_render.json','w'), indent=1)"
   }
   {
+    mkdir -p /tmp/fr
+    render_row camera_fused  # first: it shows at once whether Triton compiles the kernel
     echo "== tests/test_fused_camera.py on the GPU (compiled)"
     # (JAX_PLATFORMS=cuda: tests/conftest.py otherwise pins the CPU, as session 9 found)
     JAX_PLATFORMS=cuda timeout 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py \
       -k "not lowers"
-    mkdir -p /tmp/fr
-    render_row camera_fused
     render_row camera
     echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
     XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
       --cameras fused --json "$OUT/bench_env_4096.json"
-    for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
     echo "== bench_act"; timeout 75 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32,bfloat16 --profile /tmp/actprof --json "$OUT/bench_act.json"
+    for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
   } > "$OUT/log.txt" 2>&1
   ;;
 quick)
