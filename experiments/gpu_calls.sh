@@ -187,7 +187,7 @@ fused)
     echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
     XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
-      --cameras fused --json "$OUT/bench_env_4096.json"
+      --cameras fused,reference --json "$OUT/bench_env_4096.json"
     echo "== bench_act"; timeout 75 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32,bfloat16 --profile /tmp/actprof --json "$OUT/bench_act.json"
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
