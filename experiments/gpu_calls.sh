@@ -172,13 +172,13 @@ fused)
   # camera, one process per method (their rows merged into one JSON after each); the env step
   # at 4,096 envs with it; other blocks and no culling; the deployed step
   render_row() {
-    echo "== bench_render 4096 $1"; timeout 60 python experiments/bench_render.py --scenes office \
+    echo "== bench_render 4096 $1"; timeout ${2:-60} python experiments/bench_render.py --scenes office \
       --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $1 --json "/tmp/fr/$1.json"
     python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/fr/*.json')) for r in json.load(open(f))], open('$OUT/bench_render.json','w'), indent=1)"
   }
   {
     mkdir -p /tmp/fr
-    render_row camera_fused  # first: it shows at once whether Triton compiles the kernel
+    render_row camera_fused 100  # first: it shows at once whether Triton compiles the kernel
     echo "== tests/test_fused_camera.py on the GPU (compiled)"
     # (JAX_PLATFORMS=cuda: tests/conftest.py otherwise pins the CPU, as session 9 found)
     JAX_PLATFORMS=cuda timeout 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py \
