@@ -22,11 +22,12 @@ import json
 import os
 import pathlib
 import shlex
-import signal
-import subprocess
 import sys
 import tarfile
 import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from experiments.launcher import run_logged  # noqa: E402
 
 T0 = time.time()
 
@@ -43,37 +44,22 @@ def pack(out: pathlib.Path, target: pathlib.Path) -> None:
 
 def launch(cmds: dict[str, list[str]], out: pathlib.Path, target: pathlib.Path, env: dict,
            deadline: float, suffix: str, pack_every_s: float = 60.0) -> dict[str, int]:
-    procs = {}
-    for name, cmd in cmds.items():
-        log = open(out / f"{name}{suffix}.log", "w")
-        log.write("$ " + shlex.join(cmd) + "\n")
-        log.flush()
-        procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-    codes = {}
-    last_pack = time.time()
-    while procs:
-        if time.time() - last_pack > pack_every_s:  # a call cut short still brings back logs
+    """Every command at once (experiments.launcher), each logged to OUT/NAME{suffix}.log, the
+    pack rewritten every `pack_every_s` while they run; stopped at `deadline` (seconds after
+    this process started)."""
+    last_pack = [time.time()]
+
+    def repack():  # a call cut short still brings back the logs
+        if time.time() - last_pack[0] > pack_every_s:
             pack(out, target)
-            last_pack = time.time()
-        for name, p in list(procs.items()):
-            if p.poll() is not None:
-                codes[name] = p.returncode
-                del procs[name]
-                print(f"[{time.time() - T0:6.0f} s] {name}{suffix} exited {p.returncode}",
-                      flush=True)
-        if time.time() - T0 > deadline:
-            for name, p in procs.items():
-                print(f"[{time.time() - T0:6.0f} s] deadline: stopping {name}{suffix}",
-                      flush=True)
-                p.send_signal(signal.SIGINT)
-            time.sleep(10)
-            for name, p in procs.items():
-                if p.poll() is None:
-                    p.kill()
-                codes[name] = p.wait()
-            break
-        time.sleep(2)
-    return codes
+            last_pack[0] = time.time()
+
+    def log(msg):
+        print(f"[{time.time() - T0:6.0f} s] {msg}", flush=True)
+
+    jobs = {f"{name}{suffix}": (cmd, out / f"{name}{suffix}.log") for name, cmd in cmds.items()}
+    codes = run_logged(jobs, env=env, deadline=T0 + deadline, on_tick=repack, poll_s=2.0, log=log)
+    return {name: codes[f"{name}{suffix}"] for name in cmds}
 
 
 def main(argv=None) -> int:

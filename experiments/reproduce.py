@@ -35,16 +35,15 @@ import dataclasses
 import json
 import os
 import pathlib
-import shlex
 import signal
 import statistics
-import subprocess
 import sys
 import time
 
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from experiments.launcher import run_logged  # noqa: E402
 from experiments.tables import markdown, read_rows, summarize  # noqa: E402
 
 METHODS = ("sac", "sac_lag", "mbpo", "smbpo", "mpc_cbf", "eirm")
@@ -594,23 +593,25 @@ def run_workers(plan: Plan, log) -> None:
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / min(plan.jobs, len(methods)):.2f}")
     root = pathlib.Path(__file__).resolve().parent.parent
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
-    queue, running, failed = list(methods), {}, []
+    jobs = {m: (worker_command(plan, m), plan.out / "runs" / f"{plan.scene}_{m}" / "reproduce.log")
+            for m in methods}
 
     def stop(signum, frame):  # a timeout's SIGTERM stops the workers too
         raise SystemExit(128 + signum)
 
+    def said(msg):
+        name, _, rest = msg.partition(": ")
+        log(f"{name}: worker {rest}")
+
     previous = signal.signal(signal.SIGTERM, stop)
-    try:
-        _schedule(plan, queue, running, failed, env, root, log)
+    try:  # (the launcher terminates the workers still running when it is interrupted)
+        codes = run_logged(jobs, env=env, cwd=root, max_parallel=plan.jobs, append=True,
+                           log=said)
     finally:
         signal.signal(signal.SIGTERM, previous)
-        for proc, f, _ in running.values():
-            proc.terminate()
-            proc.wait()
-            f.close()
+    failed = [m for m in methods if codes.get(m) != 0]
     if failed:
-        logs = ", ".join(str(plan.out / "runs" / f"{plan.scene}_{a}" / "reproduce.log")
-                         for a in failed)
+        logs = ", ".join(str(jobs[a][1]) for a in failed)
         raise MethodFailed(f"{', '.join(failed)} failed; see {logs}")
 
 
@@ -619,31 +620,6 @@ def _done(plan: Plan, algo: str) -> bool:
     d = plan.out / "runs" / f"{plan.scene}_{algo}"
     first = d / ("eval.jsonl" if algo in CONTROLLERS else "reproduced.json")
     return first.is_file() and (algo not in plan.algos or (d / "maze.jsonl").is_file())
-
-
-def _schedule(plan, queue, running, failed, env, root, log) -> None:
-    while queue or running:
-        while queue and len(running) < plan.jobs:
-            algo = queue.pop(0)
-            d = plan.out / "runs" / f"{plan.scene}_{algo}"
-            d.mkdir(parents=True, exist_ok=True)
-            cmd = worker_command(plan, algo)
-            f = open(d / "reproduce.log", "a")
-            f.write("$ " + shlex.join(cmd) + "\n")
-            f.flush()  # before the worker's own output
-            running[algo] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env,
-                                              cwd=root), f, time.perf_counter())
-            log(f"{algo}: worker started ({d / 'reproduce.log'})")
-        time.sleep(0.5)
-        for algo, (proc, f, t) in list(running.items()):
-            if proc.poll() is None:
-                continue
-            f.close()
-            del running[algo]
-            log(f"{algo}: worker exited with {proc.returncode} after "
-                f"{time.perf_counter() - t:.0f} s")
-            if proc.returncode != 0:
-                failed.append(algo)
 
 
 def method_stage(plan: Plan, log) -> None:
