@@ -45,6 +45,28 @@ _CX, _CY, _CZ, _C, _S, _HX, _HY, _HZ, _TYPE, _R, _G, _B, _FLOOR = range(13)
 BLOCKS = (64, 128, 256, 512, 1024, 2048, 4096, 8192)
 
 
+def unsupported(model: mujoco.MjModel, geom_ids) -> str | None:
+    """Why the fused camera cannot render these geoms of `model` (a message naming the first
+    geom it refuses), or None when it can."""
+    geom_ids = np.asarray(sorted(set(int(g) for g in geom_ids)), np.int32)
+    if geom_ids.size == 0:
+        return "the fused camera needs at least one geom"
+    types = np.asarray(model.geom_type[geom_ids], np.int32)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    for g, t, up in zip(geom_ids, types, _upright_geoms(model, geom_ids)):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g)) or f"#{g}"
+        if t not in SUPPORTED:
+            return (f"the fused camera supports box, capsule, sphere and plane geoms; geom "
+                    f"{name!r} is {mujoco.mjtGeom(t).name}")
+        if not up:
+            return (f"the fused camera needs geoms that never tilt (static or mocap, rotated "
+                    f"about z only); geom {name!r} can tilt: use the reference camera")
+        if t == GEOM_PLANE and data.geom_xmat[g][8] < 0:
+            return f"plane {name!r} faces down; the fused camera's planes face +z"
+    return None
+
+
 class FusedCamera:
     """Renders frames of R rays (fixed camera-frame directions) as one Pallas kernel.
 
@@ -71,23 +93,12 @@ class FusedCamera:
         if block not in BLOCKS:
             raise ValueError(f"block={block!r} is invalid; allowed: {', '.join(map(str, BLOCKS))}")
         geom_ids = np.asarray(sorted(set(int(g) for g in geom_ids)), np.int32)
-        if geom_ids.size == 0:
-            raise ValueError("the fused camera needs at least one geom")
+        reason = unsupported(model, geom_ids)
+        if reason is not None:
+            raise ValueError(reason)
         types = np.asarray(model.geom_type[geom_ids], np.int32)
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
-        upright = _upright_geoms(model, geom_ids)
-        for g, t, up in zip(geom_ids, types, upright):
-            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g)) or f"#{g}"
-            if t not in SUPPORTED:
-                raise ValueError(f"the fused camera supports box, capsule, sphere and plane "
-                                 f"geoms; geom {name!r} is {mujoco.mjtGeom(t).name}")
-            if not up:
-                raise ValueError(f"the fused camera needs geoms that never tilt (static or "
-                                 f"mocap, rotated about z only); geom {name!r} can tilt: use "
-                                 f"the reference camera")
-            if t == GEOM_PLANE and data.geom_xmat[g][8] < 0:
-                raise ValueError(f"plane {name!r} faces down; the fused camera's planes face +z")
         self.geom_ids = geom_ids
         self.num_rays = int(directions.shape[0])
         self.block = int(block)

@@ -36,6 +36,7 @@ from mujoco import mjx
 
 from envs import noise as noise_lib
 from envs.camera import CAMERA_METHODS, FisheyeCamera
+from envs.fused_camera import unsupported as fused_unsupported
 from envs.errors import invalid
 from envs.movers import MoverState, Movers
 from envs.rangefinder import Rangefinder
@@ -84,9 +85,10 @@ class EnvConfig:
     envs.raycast.CulledCaster), "fused" (ray tests and shading in one Pallas kernel per block of
     pixels, envs.fused_camera; CUDA GPUs, interpreted on the CPU), or "auto" (the default): culled
     on a CPU backend, where it is 2.4x faster than the reference (307 against 128 frames/s at 64
-    envs, 2 cores, office 128 x 160), and the reference path on an accelerator, where the culled
-    camera was 1.5x slower (76k against 115k frames/s at 4,096 envs on one H100; BENCHMARKS.md,
-    issue 12)."""
+    envs, 2 cores, office 128 x 160); fused on a CUDA GPU, where it is 7.8x faster than the
+    reference (939k against 120k frames/s at 4,096 envs on one H200; the env step 455k against
+    87k steps/s; BENCHMARKS.md, issue 12), for every scene whose geoms it renders (upright
+    boxes, capsules, spheres, +z planes; all built-in scenes); else the reference path."""
     goal_marker: bool = True
     """Draw the goal as a visible green post, so that vision can correct biased odometry."""
     pixel_noise_std: float = 3.0
@@ -172,12 +174,21 @@ class State:
     info: dict[str, Any]
 
 
-def resolve_camera_method(method: str, backend: str | None = None) -> str:
+def resolve_camera_method(method: str, backend: str | None = None, model=None,
+                          geom_ids=None) -> str:
     """The camera method that `EnvConfig.camera_method` names on `backend` (default: JAX's):
-    "auto" is "culled" on a CPU and "reference" on an accelerator (see `EnvConfig`)."""
+    "auto" is "culled" on a CPU, "fused" on a CUDA GPU when the fused camera can render the
+    camera's geoms (`envs.fused_camera.unsupported` of `model` and `geom_ids`; every built-in
+    scene's can), else "reference" (see `EnvConfig`)."""
     if method != "auto":
         return method
-    return "culled" if (backend or jax.default_backend()) == "cpu" else "reference"
+    backend = backend or jax.default_backend()
+    if backend == "cpu":
+        return "culled"
+    if backend == "gpu" and model is not None:
+        if fused_unsupported(model, geom_ids) is None:
+            return "fused"
+    return "reference"
 
 
 def _farthest(points: np.ndarray, others: np.ndarray, chunk: int = 2048) -> np.ndarray:
@@ -268,7 +279,9 @@ class NavEnv:
             camera_geoms = np.setdiff1d(camera_geoms, geo.goal_geoms)
         self.camera = (FisheyeCamera(model, camera_geoms, config.image_height, config.image_width,
                                      config.fov_deg, mount_height=float(self.camera_offset[2]),
-                                     method=resolve_camera_method(config.camera_method))
+                                     method=resolve_camera_method(config.camera_method,
+                                                                  model=model,
+                                                                  geom_ids=camera_geoms))
                        if config.render else None)
         self.rangefinder = Rangefinder(model, geo.obstacle_geoms, config.num_range_rays,
                                        config.range_max, half_length, half_width)

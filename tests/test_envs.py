@@ -6,12 +6,13 @@ compilations in all.
 """
 
 import jax
+import mujoco
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import envs
-from envs.nav_env import STATE_SIZE
+from envs.nav_env import STATE_SIZE, resolve_camera_method
 
 BATCH = 4
 MAX_STEPS = 3
@@ -214,9 +215,22 @@ def test_bad_names_and_overrides():
         envs.make("office", fov_deg=400)
     with pytest.raises(ValueError, match="camera_method=.sometimes.*auto, reference, culled, fused"):
         envs.make("office", camera_method="sometimes")
-    # "auto": the culled camera on a CPU backend (the reference path on an accelerator)
+    # "auto": the culled camera on a CPU backend, the fused one on a CUDA GPU where it can
+    # render the scene, else the reference path
     auto = envs.make("office", image_height=64, image_width=80)
-    assert (auto.camera.culled is not None) == (jax.default_backend() == "cpu")
+    assert auto.camera.method == {"cpu": "culled", "gpu": "fused"}.get(jax.default_backend(),
+                                                                      "reference")
+    geoms = auto.camera.caster.geom_ids
+    assert resolve_camera_method("auto", "cpu", auto.mj_model, geoms) == "culled"
+    assert resolve_camera_method("auto", "gpu", auto.mj_model, geoms) == "fused"
+    assert resolve_camera_method("auto", "tpu", auto.mj_model, geoms) == "reference"
+    assert resolve_camera_method("reference", "gpu", auto.mj_model, geoms) == "reference"
+    tilted = mujoco.MjModel.from_xml_string("""
+    <mujoco><worldbody>
+      <geom type="plane" size="0 0 1"/>
+      <geom name="leaning" type="box" pos="1 0 1" size="0.3 0.2 0.4" euler="0.4 0 0"/>
+    </worldbody></mujoco>""")
+    assert resolve_camera_method("auto", "gpu", tilted, [0, 1]) == "reference"
     assert envs.make("office", image_height=64, image_width=80,
                      camera_method="reference").camera.culled is None
     with pytest.raises(ValueError, match="min_start_goal_distance=100"):
