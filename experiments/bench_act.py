@@ -11,11 +11,12 @@ initialised: latency does not depend on the weights. `jax.jit(...).lower(...).co
 then the median of `--calls` timed calls, each blocked until its action is ready. The paper's
 figure is 2.85 ms per step on its robot computer.
 
-Besides that row ("pytree": the parameters passed as their pytrees, hundreds of arrays), each
-configuration is timed as "flat" (the agent's and the world model's parameters raveled into one
-vector each outside the timed loop, unraveled inside the compiled function, where the slices
-fuse: a deployed robot passes two arrays) and "dispatch" (the flat signature with a trivial
-body: what calling a compiled function costs on this host, with no device work).
+Besides that row ("pytree": the parameters passed as their pytrees, dozens of arrays), each
+configuration is timed as "flat" (`eirm_jax.deploy.DeployedPolicy`, the library's deployed
+step: the agent's and the world model's parameters raveled into one vector each at
+construction, unraveled inside the compiled function, where the slices fuse; a deployed robot
+passes two arrays; its call's shape check is timed too) and "dispatch" (the flat signature with
+a trivial body: what calling a compiled function costs on this host, with no device work).
 
 With `--profile DIR` the "flat" step is also traced over 10 calls (experiments.profiling): the
 device busy time and kernel launches per call and its top kernels, each named back to the
@@ -25,6 +26,7 @@ source lines it was fused from, so that a step above its target shows where its 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -35,6 +37,7 @@ import jax
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from eirm_jax.config import GPU_PRESET, TrainConfig, resolve  # noqa: E402
+from eirm_jax.deploy import DeployedPolicy  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
@@ -60,19 +63,9 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
     def act(p, m, o, n, k):
         return trainer.act(p, m, o, k, deterministic=True, noise_model=n)[0]
 
-    from jax.flatten_util import ravel_pytree
-
-    flat_p, unravel_p = ravel_pytree(params)
-    flat_m, unravel_m = ravel_pytree(model)
-
-    def act_flat(fp, fm, o, n, k):
-        return act(unravel_p(fp), unravel_m(fm), o, n, k)
-
     def dispatch_only(fp, fm, o, n, k):
         return fp[:2] + fm[:1] + k[:1].astype(fp.dtype)
 
-    variants = {"pytree": (act, (params, model)), "flat": (act_flat, (flat_p, flat_m)),
-                "dispatch": (dispatch_only, (flat_p, flat_m))}
     keys = [jax.random.PRNGKey(i) for i in range(calls)]
     base = dict(algo=algo, height=height, width=width, encoder_dtype=encoder_dtype,
                 shield=bool(cfg.shield), shield_candidates=cfg.shield_candidates if cfg.shield
@@ -80,15 +73,22 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
                 backend=jax.default_backend(),
                 param_arrays=len(jax.tree.leaves((params, model))))
     rows = []
-    for name, (fn, ps) in variants.items():
+    for name in ("pytree", "flat", "dispatch"):
         t0 = time.perf_counter()
-        compiled = jax.jit(fn).lower(*ps, obs, noise_model, keys[0]).compile()
+        if name == "flat":  # the library's deployed step: its call, its shape check included
+            policy = DeployedPolicy(trainer, params, model, obs, noise_model)
+            call = functools.partial(policy, obs, noise_model)
+            flat = (policy.flat_params, policy.flat_model)
+        else:
+            fn, ps = (act, (params, model)) if name == "pytree" else (dispatch_only, flat)
+            compiled = jax.jit(fn).lower(*ps, obs, noise_model, keys[0]).compile()
+            call = functools.partial(compiled, *ps, obs, noise_model)
         compile_s = time.perf_counter() - t0
-        jax.block_until_ready(compiled(*ps, obs, noise_model, keys[0]))
+        jax.block_until_ready(call(keys[0]))
         lat = []
         for k in keys:
             t0 = time.perf_counter()
-            jax.block_until_ready(compiled(*ps, obs, noise_model, k))
+            jax.block_until_ready(call(k))
             lat.append(time.perf_counter() - t0)
         rows.append(dict(base, variant=name, act_ms_median=1e3 * statistics.median(lat),
                          act_ms_p90=1e3 * sorted(lat)[int(0.9 * len(lat))],
@@ -96,13 +96,12 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
         if profile_dir and name == "flat":
             from experiments.profiling import profile
 
-            def repeated(*a):
-                return [compiled(*a) for _ in range(PROFILED_CALLS)]
+            def repeated(k):
+                return [call(k) for _ in range(PROFILED_CALLS)]
 
             tag = f"{algo}_{encoder_dtype}_{height}x{width}"
-            summary, _ = profile(repeated, (*ps, obs, noise_model, keys[0]),
-                                 os.path.join(profile_dir, tag),
-                                 hlo_dir=os.path.join(profile_dir, "hlo"), module="jit_act_flat")
+            summary, _ = profile(repeated, (keys[0],), os.path.join(profile_dir, tag),
+                                 hlo_dir=os.path.join(profile_dir, "hlo"), module="jit_step")
             summary.update(calls=PROFILED_CALLS,
                            busy_ms_per_call=summary["busy_ms"] / PROFILED_CALLS,
                            launches_per_call=summary["launches"] / PROFILED_CALLS)
