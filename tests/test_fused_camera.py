@@ -143,13 +143,17 @@ def test_fused_kernel_lowers_to_triton_for_cuda(scene, monkeypatch):
     data, origins, yaw = _poses(env, 2, seed=1)
     xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    for cull, hits in ((True, True), (False, False)):
+    for cull, hits, seeds in ((True, True, False), (False, False, False), (True, False, True)):
         fused = FusedCamera(env.mj_model, cam.caster.geom_ids, cam.directions, cam.colours,
                             BACKGROUND, FLOOR_TILE, block=64, cull=cull, interpret=False)
         fn = fused.cast if hits else fused.render
+        batched = jax.vmap(lambda o, y: fn(xpos, xmat, o, y))
+        args = (origins, yaw)
+        if seeds:  # vmapped seeds around vmapped envs, as training with --seeds runs it
+            batched, args = jax.vmap(batched), (np.stack([origins] * 3), np.stack([yaw] * 3))
         exported = export.export(
-            jax.jit(jax.vmap(lambda o, y: fn(xpos, xmat, o, y))), platforms=["cuda"],
+            jax.jit(batched), platforms=["cuda"],
             disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(
-            origins, yaw)
+            *args)
         module = exported.mlir_module()
         assert "__gpu$xla.gpu.triton" in module and 'name = "fused_fisheye"' in module
