@@ -46,7 +46,7 @@ def launch(cmds: dict[str, list[str]], out: pathlib.Path, target: pathlib.Path, 
            deadline: float, suffix: str, pack_every_s: float = 60.0) -> dict[str, int]:
     """Every command at once (experiments.launcher), each logged to OUT/NAME{suffix}.log, the
     pack rewritten every `pack_every_s` while they run; stopped at `deadline` (seconds after
-    this process started)."""
+    this process started). A job the deadline leaves unstarted has no code."""
     last_pack = [time.time()]
 
     def repack():  # a call cut short still brings back the logs
@@ -59,7 +59,7 @@ def launch(cmds: dict[str, list[str]], out: pathlib.Path, target: pathlib.Path, 
 
     jobs = {f"{name}{suffix}": (cmd, out / f"{name}{suffix}.log") for name, cmd in cmds.items()}
     codes = run_logged(jobs, env=env, deadline=T0 + deadline, on_tick=repack, poll_s=2.0, log=log)
-    return {name: codes[f"{name}{suffix}"] for name in cmds}
+    return {name: codes[f"{name}{suffix}"] for name in cmds if f"{name}{suffix}" in codes}
 
 
 def main(argv=None) -> int:

@@ -25,6 +25,10 @@ def test_launch_stops_a_job_at_the_deadline_and_pack_leaves_checkpoints_out(tmp_
     with tarfile.open(target) as tar:  # packed while the jobs ran
         names = tar.getnames()
     assert "runs/a/metrics.jsonl" in names and not any("checkpoints" in n for n in names)
+    # a stage whose deadline has passed (the GIFs after a long training) starts nothing
+    late = cr.launch({"gif": [sys.executable, "-c", "print('late')"]}, out, target, env=None,
+                     deadline=time.time() - cr.T0 - 1.0, suffix="_v")
+    assert late == {} and not (out / "gif_v.log").exists()
 
 
 def test_the_stages_command_lines(tmp_path, monkeypatch):
