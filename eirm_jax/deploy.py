@@ -37,13 +37,13 @@ class DeployedPolicy:
                                noise_model=n)[0]
 
         self._signature = _signature(obs, noise_model)
+        self._names = _named(obs, noise_model)  # for the error message
         self._step = jax.jit(step).lower(self.flat_params, self.flat_model, obs, noise_model,
                                          jax.random.PRNGKey(0)).compile()
-        self._example = (obs, noise_model)
 
     def __call__(self, obs, noise_model, rng) -> jax.Array:
         if _signature(obs, noise_model) != self._signature:  # a few microseconds
-            want, got = _named(*self._example), _named(obs, noise_model)
+            want, got = self._names, _named(obs, noise_model)
             bad = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
             raise ValueError("the deployed step was compiled for "
                              + ", ".join(f"{k} {want.get(k)}" for k in bad)

@@ -185,9 +185,8 @@ def resolve_camera_method(method: str, backend: str | None = None, model=None,
     backend = backend or jax.default_backend()
     if backend == "cpu":
         return "culled"
-    if backend == "gpu" and model is not None:
-        if fused_unsupported(model, geom_ids) is None:
-            return "fused"
+    if backend == "gpu" and model is not None and fused_unsupported(model, geom_ids) is None:
+        return "fused"
     return "reference"
 
 
