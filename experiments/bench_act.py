@@ -64,7 +64,7 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
         return trainer.act(p, m, o, k, deterministic=True, noise_model=n)[0]
 
     def dispatch_only(fp, fm, o, n, k):
-        return fp[:2] + fm[:1] + k[:1].astype(fp.dtype)
+        return fp[:2] + fm[:1].sum() + k[:1].astype(fp.dtype)  # sac: no model, fm empty
 
     keys = [jax.random.PRNGKey(i) for i in range(calls)]
     base = dict(algo=algo, height=height, width=width, encoder_dtype=encoder_dtype,
@@ -72,18 +72,20 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
                 else 0, calls=calls, device=str(jax.devices()[0].device_kind),
                 backend=jax.default_backend(),
                 param_arrays=len(jax.tree.leaves((params, model))))
+    t0 = time.perf_counter()  # the library's deployed step: its call, its shape check included
+    policy = DeployedPolicy(trainer, params, model, obs, noise_model)
+    deploy_compile_s = time.perf_counter() - t0
+    flat = (policy.flat_params, policy.flat_model)
     rows = []
     for name in ("pytree", "flat", "dispatch"):
         t0 = time.perf_counter()
-        if name == "flat":  # the library's deployed step: its call, its shape check included
-            policy = DeployedPolicy(trainer, params, model, obs, noise_model)
+        if name == "flat":
             call = functools.partial(policy, obs, noise_model)
-            flat = (policy.flat_params, policy.flat_model)
         else:
             fn, ps = (act, (params, model)) if name == "pytree" else (dispatch_only, flat)
             compiled = jax.jit(fn).lower(*ps, obs, noise_model, keys[0]).compile()
             call = functools.partial(compiled, *ps, obs, noise_model)
-        compile_s = time.perf_counter() - t0
+        compile_s = deploy_compile_s if name == "flat" else time.perf_counter() - t0
         jax.block_until_ready(call(keys[0]))
         lat = []
         for k in keys:
