@@ -10,7 +10,10 @@ runs it, but with the agent's and the world model's parameters raveled into one 
 once, at construction, and unraveled inside the compiled program, where the slices fuse. A call
 then passes two parameter arrays instead of the pytrees' dozens (71 for eirm). On one H200 that
 is 0.34 ms a step against 0.47 ms (BENCHMARKS.md, issue 12: the step is host-bound, 0.145 ms of
-device work in 47 kernels); on a CPU the two are alike. The program is compiled for the shapes
+device work in 47 kernels). On a CPU the raveled step is slower, since the unravel
+copies the parameters there: eirm at 16 x 20 on 2 cores, 2.57 ms against 2.07 ms with the
+pytrees (session 9, `experiments/bench_act.py`), so a CPU robot is better served by a jitted
+`Trainer.act`. The program is compiled for the shapes
 of the example `obs` and `noise_model` given at construction (batch 1 for a robot); another
 shape is refused by name.
 """
