@@ -1,5 +1,5 @@
 """Approximators of the agent (Table II): conv encoder, squashed-Gaussian actor, twin reward
-critics and a cost critic.
+critics and a cost critic (the three critics as one ensemble MLP).
 
 Encoder: three 5x5 convolutions, stride 2, padding 2, with [32, 64, 128] filters and leaky ReLU
 on the three stacked RGB frames (as 9 channels), flattened ([20, 16, 128] at 128 x 160), then a
@@ -76,25 +76,46 @@ class Actor(nn.Module):
         return mean, log_std
 
 
-class TwinCritic(nn.Module):
-    """Two independent Q heads (clipped double Q); outputs (2, ...)."""
+class CriticEnsemble(nn.Module):
+    """The reward twins (clipped double Q) and the cost critic as one ensemble MLP of
+    `members` = 3 heads on the same input: outputs (3, ...) = (Q_1, Q_2, Q_c).
+
+    Each layer is one (members, in, out) kernel, so every layer of the three critics is a single
+    batched matmul and the three are differentiated, updated by Adam and averaged into their
+    targets as one array each (issue 12: fewer, larger kernels per update). The members stay
+    independent functions: member m's output reads only member m's weights. `apply_members` applies some
+    members alone (the shield reads the twin pair only)."""
 
     hidden_sizes: tuple[int, ...]
+    members: int = 3
 
     @nn.compact
     def __call__(self, features, action):
         x = jnp.concatenate([features, action], -1)
-        twin = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True},
-                       in_axes=None, out_axes=0, axis_size=2)
-        return twin(self.hidden_sizes, 1)(x)[..., 0]
+        kernel_init = nn.initializers.lecun_normal(batch_axis=(0,))  # nn.Dense's, per member
+        sizes = (*self.hidden_sizes, 1)
+        for i, width in enumerate(sizes):
+            kernel = self.param(f"kernel_{i}", kernel_init, (self.members, x.shape[-1], width))
+            bias = self.param(f"bias_{i}", nn.initializers.zeros_init(), (self.members, width))
+            # the first layer's input is shared by the members; later ones are per member
+            x = jnp.einsum("...i,mio->m...o" if i == 0 else "m...i,mio->m...o", x, kernel)
+            x = x + bias.reshape(bias.shape[:1] + (1,) * (x.ndim - 2) + bias.shape[1:])
+            if i < len(sizes) - 1:
+                x = nn.leaky_relu(x)
+        return x[..., 0]
 
 
-class CostCritic(nn.Module):
-    hidden_sizes: tuple[int, ...]
+REWARD_MEMBERS = slice(0, 2)  # CriticEnsemble's reward twins
+COST_MEMBER = 2  # and its cost critic
 
-    @nn.compact
-    def __call__(self, features, action):
-        return MLP(self.hidden_sizes, 1)(jnp.concatenate([features, action], -1))[..., 0]
+
+def apply_members(critic: CriticEnsemble, critic_params, index, features, action):
+    """Some members of a CriticEnsemble alone (index: a slice, or an int kept as an axis of one):
+    their parameters sliced out and applied by the same ensemble of that many members."""
+    index = slice(index, index + 1) if isinstance(index, int) else index
+    sub = jax.tree.map(lambda p: p[index], critic_params)
+    size = jax.tree.leaves(sub)[0].shape[0]
+    return critic.clone(members=size).apply(sub, features, action)
 
 
 def unrolled_under_vmap(apply):
@@ -179,11 +200,9 @@ def squashed_gaussian(mean, log_std) -> distrax.Distribution:
 class AgentParams:
     encoder: dict
     actor: dict
-    critic: dict
-    cost_critic: dict
+    critic: dict  # CriticEnsemble: (Q_1, Q_2, Q_c)
     target_encoder: dict
     target_critic: dict
-    target_cost_critic: dict
     log_alpha: jax.Array
 
 
@@ -192,8 +211,7 @@ class Networks(struct.PyTreeNode):
 
     encoder: Encoder = struct.field(pytree_node=False)
     actor: Actor = struct.field(pytree_node=False)
-    critic: TwinCritic = struct.field(pytree_node=False)
-    cost_critic: CostCritic = struct.field(pytree_node=False)
+    critic: CriticEnsemble = struct.field(pytree_node=False)
     state_indices: tuple[int, ...] = struct.field(pytree_node=False)
     unroll_seeds: bool = struct.field(pytree_node=False, default=False)
 
@@ -211,17 +229,15 @@ class Networks(struct.PyTreeNode):
         return jnp.concatenate([z, state[..., self.state_indices]], -1)
 
     def init(self, rng, image, state, init_alpha: float) -> AgentParams:
-        k_enc, k_act, k_cri, k_cost = jax.random.split(rng, 4)
+        k_enc, k_act, k_cri = jax.random.split(rng, 3)
         enc = self.encoder.init(k_enc, image)
         z = self.encode(enc, image)
         feats = self.features(z, state)
         action = jnp.zeros(feats.shape[:-1] + (self.actor.action_size,))
         actor = self.actor.init(k_act, feats)
         critic = self.critic.init(k_cri, feats, action)
-        cost_critic = self.cost_critic.init(k_cost, feats, action)
-        return AgentParams(encoder=enc, actor=actor, critic=critic, cost_critic=cost_critic,
+        return AgentParams(encoder=enc, actor=actor, critic=critic,
                            target_encoder=enc, target_critic=critic,
-                           target_cost_critic=cost_critic,
                            log_alpha=jnp.log(jnp.asarray(init_alpha, jnp.float32)))
 
     def policy(self, actor_params, feats) -> distrax.Distribution:
@@ -250,6 +266,5 @@ def make_networks(channels, latent_size, hidden_sizes, action_size=2,
                                     kernel_size),
                     unroll_seeds=unroll_seeds,
                     actor=Actor(tuple(hidden_sizes), action_size),
-                    critic=TwinCritic(tuple(hidden_sizes)),
-                    cost_critic=CostCritic(tuple(hidden_sizes)),
+                    critic=CriticEnsemble(tuple(hidden_sizes)),
                     state_indices=tuple(state_indices))

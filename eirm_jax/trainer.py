@@ -44,7 +44,8 @@ from eirm_jax import integrity as im
 from eirm_jax import losses
 from envs import noise as noise_lib
 from eirm_jax.config import TrainConfig, validate
-from eirm_jax.networks import AgentParams, make_networks, random_shift
+from eirm_jax.networks import (COST_MEMBER, REWARD_MEMBERS, AgentParams, apply_members,
+                               make_networks, random_shift)
 from eirm_jax.replay import PER_ENV_FIELDS, RealBuffer, Transitions, VirtualBuffer, concat
 from eirm_jax.world_model import (
     EnsembleWorldModel,
@@ -180,7 +181,7 @@ class Trainer:
         env_state = self.reset_envs(jax.random.split(k_env, self.num_envs))
         obs = env_state.obs
         params = self.nets.init(k_net, obs["image"][:1], obs["state"][:1], c.init_alpha)
-        critic_params = (params.encoder, params.critic, params.cost_critic)
+        critic_params = (params.encoder, params.critic)
         real = RealBuffer.create(self.rows, self.num_envs, c.image_height, c.image_width,
                                  self.state_size, ACTION_SIZE)
         model = virtual = None
@@ -292,9 +293,9 @@ class Trainer:
             per_env = lambda x: x[:, None]  # noqa: E731  (E, ...) -> (E, 1, ...), against (E, K)
             rep = self.report(model_params, per_env(obs["state"]), per_env(z), cands,
                               jax.tree.map(per_env, noise_model))  # (E, K)
-            q = jnp.min(self.nets.critic.apply(
-                params.critic, jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]),
-                cands), axis=0)
+            q = jnp.min(apply_members(  # the reward twins alone
+                self.nets.critic, params.critic, REWARD_MEMBERS,
+                jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]), cands), axis=0)
             choice, infeasible = im.shield(rep.eirm, q, c.epsilon)
             if explore_uniform is not None:
                 choice = jnp.where(explore_uniform, 0, choice)
@@ -453,33 +454,38 @@ class Trainer:
         f_next = nets.features(z_next, batch.next_state)
         next_dist = nets.policy(p.actor, f_next)
         a_next, logp_next = next_dist.sample_and_log_prob(seed=k_next)
-        q_next = jnp.min(nets.critic.apply(p.target_critic, f_next, a_next), 0)
+        # the three target critics in one pass: (Q_1', Q_2', Q_c')
+        q3_next = nets.critic.apply(p.target_critic, f_next, a_next)
+        q_next = jnp.min(q3_next[REWARD_MEMBERS], 0)
         y = losses.soft_td_target(batch.reward, batch.terminal, q_next, logp_next, alpha, c.gamma,
                                   batch.steps)
-        qc_next = nets.cost_critic.apply(p.target_cost_critic, f_next, a_next)
+        qc_next = q3_next[COST_MEMBER]
         y_c = losses.cost_td_target(batch.risk, batch.terminal, qc_next, c.cost_gamma,
                                     failure=batch.collision * batch.terminal, steps=batch.steps)
 
         def critic_objective(trainable):
-            enc, critic, cost_critic = trainable
+            # the encoder and the three critics (one ensemble) under one loss; an unconstrained
+            # algorithm leaves the cost member untrained (its gradient is zero)
+            enc, critic = trainable
             z = nets.encode(enc, image)
             f = nets.features(z, batch.state)
-            q = nets.critic.apply(critic, f, batch.action)
+            q3 = nets.critic.apply(critic, f, batch.action)
+            q = q3[REWARD_MEMBERS]
             loss = losses.critic_loss(q, y, batch.mask)
-            qc = nets.cost_critic.apply(cost_critic, f, batch.action)
-            c_loss = losses.cost_critic_loss(qc, y_c, batch.mask) if c.constrained else 0.0
+            c_loss = (losses.cost_critic_loss(q3[COST_MEMBER], y_c, batch.mask) if c.constrained
+                      else 0.0)
             return loss + c_loss, (z, q, loss, c_loss)
 
-        (encoder, critic, cost_critic), critic_opt, (_, (z, q, q_loss, c_loss)) = gradient_step(
-            critic_objective, (p.encoder, p.critic, p.cost_critic), self.critic_tx, ts.critic_opt)
+        (encoder, critic), critic_opt, (_, (z, q, q_loss, c_loss)) = gradient_step(
+            critic_objective, (p.encoder, p.critic), self.critic_tx, ts.critic_opt)
 
         feats = nets.features(jax.lax.stop_gradient(z), batch.state)  # the actor never trains z
 
         def actor_objective(actor):
             dist = nets.policy(actor, feats)
             a, logp = dist.sample_and_log_prob(seed=k_pi)
-            q_pi = jnp.min(nets.critic.apply(critic, feats, a), 0)
-            qc_pi = nets.cost_critic.apply(cost_critic, feats, a)
+            q3_pi = nets.critic.apply(critic, feats, a)
+            q_pi, qc_pi = jnp.min(q3_pi[REWARD_MEMBERS], 0), q3_pi[COST_MEMBER]
             return losses.actor_loss(logp, q_pi, qc_pi, alpha, ts.beta, batch.mask), logp
 
         actor, actor_opt, (a_loss, logp) = gradient_step(actor_objective, p.actor,
@@ -493,9 +499,9 @@ class Trainer:
 
         ema = lambda new, old: optax.incremental_update(new, old, c.tau)  # noqa: E731
         params = AgentParams(
-            encoder=encoder, actor=actor, critic=critic, cost_critic=cost_critic,
+            encoder=encoder, actor=actor, critic=critic,
             target_encoder=ema(encoder, p.target_encoder), target_critic=ema(critic, p.target_critic),
-            target_cost_critic=ema(cost_critic, p.target_cost_critic), log_alpha=log_alpha)
+            log_alpha=log_alpha)
         metrics = {"loss/critic": q_loss, "loss/cost_critic": c_loss, "loss/actor": a_loss,
                    "loss/alpha": al_loss, "alpha": alpha, "q_mean": losses.masked_mean(
                        jnp.mean(q, 0), batch.mask),

@@ -77,3 +77,42 @@ def test_alpha_loss_direction():
     # value: -alpha * (log pi + H_target) = -0.1 * (3 - 2)
     assert float(losses.alpha_loss(jnp.log(0.1), jnp.array([3.0]), target_entropy,
                                    jnp.ones(1))) == pytest.approx(-0.1, rel=1e-5)
+
+
+def test_critic_ensemble_is_three_independent_mlps():
+    """The fused critics (networks.CriticEnsemble): each member is the Table II MLP on
+    [features, action] with its own weights (a NumPy reference per member), its output reads
+    no other member's weights, and the first two members alone are the twin pair (the shield)."""
+    import jax
+    from eirm_jax.networks import COST_MEMBER, REWARD_MEMBERS, CriticEnsemble, apply_members
+
+    net = CriticEnsemble((16, 8))
+    feats = np.random.default_rng(0).normal(size=(5, 6)).astype(np.float32)
+    action = np.random.default_rng(1).uniform(-1, 1, size=(5, 2)).astype(np.float32)
+    params = net.init(jax.random.PRNGKey(0), feats, action)
+    out = np.asarray(net.apply(params, feats, action))
+    assert out.shape == (3, 5)
+
+    def reference(m):
+        x = np.concatenate([feats, action], -1)
+        for i in range(3):
+            x = x @ np.asarray(params["params"][f"kernel_{i}"][m]) + np.asarray(
+                params["params"][f"bias_{i}"][m])
+            x = np.where(x > 0, x, 0.01 * x) if i < 2 else x
+        return x[:, 0]
+
+    for m in range(3):
+        np.testing.assert_allclose(out[m], reference(m), rtol=1e-5, atol=1e-5)
+    # distinct initial weights per member
+    k0 = np.asarray(params["params"]["kernel_0"])
+    assert not np.allclose(k0[0], k0[1]) and not np.allclose(k0[0], k0[2])
+    # nn.Dense's initial scale per member (lecun normal over the input size, 8 inputs)
+    assert 0.5 < k0.std() * np.sqrt(8) < 1.5
+    # the cost member's gradient touches only its own weights
+    grads = jax.grad(lambda p: net.apply(p, feats, action)[COST_MEMBER].sum())(params)
+    for leaf in jax.tree.leaves(grads):
+        assert np.all(np.asarray(leaf)[REWARD_MEMBERS] == 0) and np.any(np.asarray(leaf)[2] != 0)
+    twins = np.asarray(apply_members(net, params, REWARD_MEMBERS, feats, action))
+    np.testing.assert_allclose(twins, out[:2], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(apply_members(net, params, COST_MEMBER, feats, action)),
+                               out[2:], rtol=1e-6)
