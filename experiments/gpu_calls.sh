@@ -9,6 +9,7 @@
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh camera_env   # issue 12: the cameras and the env at 4,096 envs
+#     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
 #     bash experiments/gpu_calls.sh fused        # issue 12: the fused Pallas camera, tested, timed
 #     bash experiments/gpu_calls.sh repro        # issue 11: the office reproduction, one call
@@ -193,6 +194,30 @@ fused)
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
   } > "$OUT/log.txt" 2>&1
   ;;
+learner)
+  # issue 12 item 3: gradient samples/s at the paper's networks and 128 x 160, bfloat16 (the GPU
+  # preset's encoder), batch 256 and 1,024, 1 and 3 seeds vmapped, the first profiled; between
+  # them the same rows of the code before the fused critic ensemble, when carried as .old/
+  # (`git archive 5679e81 eirm_jax envs xml experiments/bench_train.py experiments/profiling.py
+  # | tar -x -C .old`); then the deployed step
+  train_rows() {  # $1 its time box (s), $2 the script, $3 batch sizes, $4 seeds, $5 the JSON, $6.. more
+    local box=$1 script=$2 batch=$3 seeds=$4 json=$5; shift 5
+    timeout "$box" python "$script" --algos eirm --num-envs 64 --iterations 2 --chunks 2 \
+      --batch-size "$batch" --seeds "$seeds" --encoder-dtype bfloat16 --json "$OUT/$json" "$@"
+  }
+  {
+    echo "== bench_train, batch 256"; train_rows 190 experiments/bench_train.py 256 1,3 \
+      bench_train.json --profile /tmp/prof
+    if [ -d .old ]; then
+      echo "== bench_train, batch 256, before the fused critics"
+      train_rows 90 .old/experiments/bench_train.py 256 1 bench_train_old.json
+    fi
+    echo "== bench_train, batch 1024"; train_rows 170 experiments/bench_train.py 1024 1,3 \
+      bench_train_b1024.json
+    echo "== bench_act"; timeout 50 python experiments/bench_act.py --algos eirm \
+      --encoder-dtype float32 --json "$OUT/bench_act.json"
+  } > "$OUT/log.txt" 2>&1
+  ;;
 quick)
   # the camera and the deployed step only, for a call of about 3 minutes
   {
@@ -203,7 +228,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|quick|fused" >&2; exit 2
+  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|quick|fused" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
