@@ -206,15 +206,15 @@ learner)
       --batch-size "$batch" --seeds "$seeds" --encoder-dtype bfloat16 --json "$OUT/$json" "$@"
   }
   {
-    echo "== bench_train, batch 256"; train_rows 190 experiments/bench_train.py 256 1,3 \
+    echo "== bench_train, batch 256"; train_rows 170 experiments/bench_train.py 256 1,3 \
       bench_train.json --profile /tmp/prof
     if [ -d .old ]; then
       echo "== bench_train, batch 256, before the fused critics"
-      train_rows 90 .old/experiments/bench_train.py 256 1 bench_train_old.json
+      train_rows 80 .old/experiments/bench_train.py 256 1 bench_train_old.json
     fi
-    echo "== bench_train, batch 1024"; train_rows 170 experiments/bench_train.py 1024 1,3 \
+    echo "== bench_train, batch 1024"; train_rows 90 experiments/bench_train.py 1024 1 \
       bench_train_b1024.json
-    echo "== bench_act"; timeout 50 python experiments/bench_act.py --algos eirm \
+    echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32 --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
