@@ -283,7 +283,10 @@ def controller_test(plan: Plan, algo: str, log) -> list[dict]:
 
 def computing_time(plan: Plan, algo: str) -> float:
     """CT: seconds per 200-decision episode at batch 1 (median of 50 jitted calls x 200),
-    measured once per method and kept in its run directory (ct.json)."""
+    measured once per method and kept in its run directory (ct.json). A learned agent's step is
+    the one its machine deploys best: `eirm_jax.deploy.DeployedPolicy` (raveled parameters,
+    compiled ahead of time) on an accelerator, a jitted `Trainer.act` on a CPU, where the
+    raveled one is slower (BENCHMARKS.md, issue 12)."""
     from eirm_jax.checkpoint import write_text_atomic
 
     f = plan.out / "runs" / f"{plan.scene}_{algo}" / "ct.json"
@@ -310,7 +313,9 @@ def _ct_devices(plan: Plan, algos) -> dict:
     return out
 
 
-def _measure_ct(plan: Plan, algo: str) -> float:
+def _measure_ct(plan: Plan, algo: str, deployed: bool | None = None) -> float:
+    """`deployed`: time `DeployedPolicy` (True) or a jitted `Trainer.act` (False); None: the
+    former on an accelerator, the latter on a CPU."""
     import jax
     import jax.numpy as jnp
 
@@ -345,9 +350,17 @@ def _measure_ct(plan: Plan, algo: str) -> float:
         obs = jax.tree.map(one, ts.env.obs)
         nm = jax.tree.map(one, ts.env.info["noise_model"])
         mp = ts.model.params if ts.model is not None else None
-        fn = jax.jit(lambda p, m, o, n, k: trainer.act(p, m, o, k, deterministic=True,
-                                                       noise_model=n)[0])
-        args = lambda i: (ts.params, mp, obs, nm, jax.random.PRNGKey(i))  # noqa: E731
+        if deployed is None:
+            deployed = jax.default_backend() != "cpu"
+        if not deployed:  # a jitted Trainer.act: the faster step on a CPU
+            fn = jax.jit(lambda p, m, o, n, k: trainer.act(p, m, o, k, deterministic=True,
+                                                           noise_model=n)[0])
+            args = lambda i: (ts.params, mp, obs, nm, jax.random.PRNGKey(i))  # noqa: E731
+        else:  # on an accelerator the deployed step (eirm_jax.deploy: 0.34 against 0.47 ms)
+            from eirm_jax.deploy import DeployedPolicy
+
+            fn = DeployedPolicy(trainer, ts.params, mp, obs, nm)
+            args = lambda i: (obs, nm, jax.random.PRNGKey(i))  # noqa: E731
     jax.block_until_ready(fn(*args(0)))
     lat = []
     for i in range(50):

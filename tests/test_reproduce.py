@@ -7,7 +7,7 @@ second call reuses everything. Its own file, so that the test suite's two worker
 import json
 import shutil
 
-from experiments.reproduce import SMOKE, main, parse, run_config
+from experiments.reproduce import SMOKE, _measure_ct, main, parse, run_config
 
 FILES = ["table4.md", "fig5_training.png", "fig6_pl_al.png", "fig7_maze.png",
          "fig8_trajectories.png", "fig9_ablation.png", "summary.json"]
@@ -40,6 +40,8 @@ def test_reproduce_smoke_trains_resumes_tests_and_reuses(tmp_path):
     assert set(eirm[0]) <= set(mpc[0])
     assert set(summary["maze"]) == {"eirm", "mpc_cbf"}
     assert len(summary["ablation_reward_ratios"]["sac"]) == 5
+    # CT of the deployed step (eirm_jax.deploy, what an accelerator times) from the same run
+    assert 0 < _measure_ct(parse(args), "eirm", deployed=True) < 60
 
     # an interrupted run: its marker and last checkpoint gone, it continues from the one before
     run = out / "runs" / "office_eirm"
