@@ -196,8 +196,8 @@ fused)
   ;;
 learner)
   # issue 12 item 3: gradient samples/s at the paper's networks and 128 x 160, bfloat16 (the GPU
-  # preset's encoder), batch 256 and 1,024, 1 and 3 seeds vmapped, the first profiled; between
-  # them the same rows of the code before the fused critic ensemble, when carried as .old/
+  # preset's encoder), batch 256 with 1 and 3 seeds vmapped (profiled), batch 1,024 with one;
+  # between them batch 256 of the code before the fused critic ensemble, when carried as .old/
   # (`git archive 5679e81 eirm_jax envs xml experiments/bench_train.py experiments/profiling.py
   # | tar -x -C .old`); then the deployed step
   train_rows() {  # $1 its time box (s), $2 the script, $3 batch sizes, $4 seeds, $5 the JSON, $6.. more
