@@ -45,6 +45,18 @@ _CX, _CY, _CZ, _C, _S, _HX, _HY, _HZ, _TYPE, _R, _G, _B, _FLOOR = range(13)
 BLOCKS = (64, 128, 256, 512, 1024, 2048, 4096, 8192)
 
 
+def compiler_unavailable() -> str | None:
+    """Why this jax cannot compile the fused kernel for a GPU (None: it can). The kernel is
+    compiled by Pallas's Triton backend, which jax 0.11 marks deprecated; a jax without it
+    cannot run `camera_method="fused"` on a GPU (`"auto"` then takes the reference camera)."""
+    try:
+        from jax.experimental.pallas import triton  # noqa: F401
+    except ImportError as e:
+        return (f"the fused camera needs Pallas's Triton backend, which jax {jax.__version__} "
+                f"does not have ({e}); use camera_method='reference' (or a jax that has it)")
+    return None
+
+
 def unsupported(model: mujoco.MjModel, geom_ids) -> str | None:
     """Why the fused camera cannot render these geoms of `model` (a message naming the first
     geom it refuses), or None when it can."""
@@ -331,7 +343,10 @@ class FusedCamera:
                              f"use the reference camera")
         params = None
         if not interpret:  # Triton's parameters name the backend (not Mosaic GPU's, which
-            from jax.experimental.pallas import triton as plgpu  # some jax versions default to)
+            reason = compiler_unavailable()  # some jax versions default to)
+            if reason is not None:
+                raise ValueError(reason)
+            from jax.experimental.pallas import triton as plgpu
             params = plgpu.CompilerParams(num_warps=self.num_warps)
         n = self._dirs.shape[0]
         width = ROW * (self.geom_ids.size + 1)

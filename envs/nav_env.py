@@ -36,6 +36,7 @@ from mujoco import mjx
 
 from envs import noise as noise_lib
 from envs.camera import CAMERA_METHODS, FisheyeCamera
+from envs.fused_camera import compiler_unavailable as fused_compiler_unavailable
 from envs.fused_camera import unsupported as fused_unsupported
 from envs.errors import invalid
 from envs.movers import MoverState, Movers
@@ -179,13 +180,15 @@ def resolve_camera_method(method: str, backend: str | None = None, model=None,
     """The camera method that `EnvConfig.camera_method` names on `backend` (default: JAX's):
     "auto" is "culled" on a CPU, "fused" on a CUDA GPU when the fused camera can render the
     camera's geoms (`envs.fused_camera.unsupported` of `model` and `geom_ids`; every built-in
-    scene's can), else "reference" (see `EnvConfig`)."""
+    scene's can) and this jax can compile it (`envs.fused_camera.compiler_unavailable`), else
+    "reference" (see `EnvConfig`)."""
     if method != "auto":
         return method
     backend = backend or jax.default_backend()
     if backend == "cpu":
         return "culled"
-    if backend == "gpu" and model is not None and fused_unsupported(model, geom_ids) is None:
+    if (backend == "gpu" and model is not None and fused_unsupported(model, geom_ids) is None
+            and fused_compiler_unavailable() is None):
         return "fused"
     return "reference"
 

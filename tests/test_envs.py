@@ -231,6 +231,29 @@ def test_bad_names_and_overrides():
       <geom name="leaning" type="box" pos="1 0 1" size="0.3 0.2 0.4" euler="0.4 0 0"/>
     </worldbody></mujoco>""")
     assert resolve_camera_method("auto", "gpu", tilted, [0, 1]) == "reference"
+
+
+def test_a_jax_without_pallas_triton_takes_the_reference_camera(monkeypatch):
+    """jax 0.11 deprecates Pallas's Triton backend, which compiles the fused camera: without it
+    "auto" takes the reference camera on a GPU, and the fused one, asked for by name, refuses to
+    compile for the GPU with a message that says why and what to use."""
+    import sys
+
+    from envs import fused_camera
+
+    auto = envs.make("office", image_height=8, image_width=10)
+    geoms = auto.camera.caster.geom_ids
+    import jax.experimental.pallas as pallas
+
+    monkeypatch.setitem(sys.modules, "jax.experimental.pallas.triton", None)  # import fails
+    monkeypatch.delattr(pallas, "triton", raising=False)
+    assert "Pallas's Triton backend" in fused_camera.compiler_unavailable()
+    assert resolve_camera_method("auto", "gpu", auto.mj_model, geoms) == "reference"
+    assert resolve_camera_method("auto", "cpu", auto.mj_model, geoms) == "culled"
+    fused = envs.make("office", image_height=8, image_width=10, camera_method="fused")
+    monkeypatch.setattr(fused_camera.jax, "default_backend", lambda: "gpu")
+    with pytest.raises(ValueError, match="Triton backend.*camera_method='reference'"):
+        fused.camera.fused._call
     assert envs.make("office", image_height=64, image_width=80,
                      camera_method="reference").camera.culled is None
     with pytest.raises(ValueError, match="min_start_goal_distance=100"):
