@@ -206,12 +206,14 @@ learner)
       --batch-size "$batch" --seeds "$seeds" --encoder-dtype bfloat16 --json "$OUT/$json" "$@"
   }
   {
-    echo "== bench_train, batch 256"; train_rows 170 experiments/bench_train.py 256 1,3 \
+    echo "== bench_train, batch 256"; train_rows 100 experiments/bench_train.py 256 1 \
       bench_train.json --profile /tmp/prof
     if [ -d .old ]; then
       echo "== bench_train, batch 256, before the fused critics"
       train_rows 80 .old/experiments/bench_train.py 256 1 bench_train_old.json
     fi
+    echo "== bench_train, batch 256, 3 seeds"; train_rows 90 experiments/bench_train.py 256 3 \
+      bench_train_s3.json
     echo "== bench_train, batch 1024"; train_rows 90 experiments/bench_train.py 1024 1 \
       bench_train_b1024.json
     echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
