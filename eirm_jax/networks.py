@@ -83,8 +83,8 @@ class CriticEnsemble(nn.Module):
     Each layer is one (members, in, out) kernel, so every layer of the three critics is a single
     batched matmul and the three are differentiated, updated by Adam and averaged into their
     targets as one array each (issue 12: fewer, larger kernels per update). The members stay
-    independent functions: member m's output reads only member m's weights. `apply_members` applies some
-    members alone (the shield reads the twin pair only)."""
+    independent functions: member m's output reads only member m's weights. `apply_members`
+    applies some members alone (the shield reads the twin pair only)."""
 
     hidden_sizes: tuple[int, ...]
     members: int = 3

@@ -295,7 +295,8 @@ class Trainer:
                               jax.tree.map(per_env, noise_model))  # (E, K)
             q = jnp.min(apply_members(  # the reward twins alone
                 self.nets.critic, params.critic, REWARD_MEMBERS,
-                jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]), cands), axis=0)
+                jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]), cands),
+                axis=0)
             choice, infeasible = im.shield(rep.eirm, q, c.epsilon)
             if explore_uniform is not None:
                 choice = jnp.where(explore_uniform, 0, choice)
