@@ -16,7 +16,8 @@ package decodes an algorithm's name. Read it beside the paper:
 "real share" is the default share of real transitions in an actor-critic batch (NOTES.md item
 13: mbpo keeps a tenth of each batch synthetic, the mix that learned best of those measured; the
 others train on real transitions only). MPC-CBF, the paper's non-learning baseline, is not a
-training algorithm and is not built yet.
+training algorithm: it is `eirm_jax.mpc_cbf` (`python -m eirm_jax.evaluate --controller
+mpc_cbf`).
 """
 
 from __future__ import annotations
