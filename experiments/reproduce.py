@@ -356,7 +356,7 @@ def _measure_ct(plan: Plan, algo: str, deployed: bool | None = None) -> float:
             fn = jax.jit(lambda p, m, o, n, k: trainer.act(p, m, o, k, deterministic=True,
                                                            noise_model=n)[0])
             args = lambda i: (ts.params, mp, obs, nm, jax.random.PRNGKey(i))  # noqa: E731
-        else:  # on an accelerator the deployed step (eirm_jax.deploy: 0.34 against 0.47 ms)
+        else:  # on an accelerator the deployed step (eirm_jax.deploy: 0.34 against 0.47 ms, H200)
             from eirm_jax.deploy import DeployedPolicy
 
             fn = DeployedPolicy(trainer, ts.params, mp, obs, nm)
