@@ -36,8 +36,7 @@ class DeployedPolicy:
         self.flat_model, unravel_m = ravel_pytree(model_params)
 
         def step(fp, fm, o, n, k):
-            return trainer.act(unravel_p(fp), unravel_m(fm), o, k, deterministic=True,
-                               noise_model=n)[0]
+            return trainer.test_action(unravel_p(fp), unravel_m(fm), o, n, k)
 
         self._signature = _signature(obs, noise_model)
         self._names = _named(obs, noise_model)  # for the error message

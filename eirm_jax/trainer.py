@@ -311,6 +311,13 @@ class Trainer:
         return action, z, info
 
     # ------------------------------------------------------------------ world model
+    def test_action(self, params: AgentParams, model_params, obs, noise_model, rng):
+        """The test protocol's action (E, A): `act` with the actor's mean and, for the eirm
+        family, the monitor and shield over the candidates; what `evaluate`, the deployed step
+        (`eirm_jax.deploy`) and the act benchmarks time."""
+        return self.act(params, model_params, obs, rng, deterministic=True,
+                        noise_model=noise_model)[0]
+
     def _model_batch(self, ts: TrainState, rng) -> WorldModelBatch:
         m = self.model.config
         n, b = m.ensemble_size, m.batch_size

@@ -60,8 +60,7 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
     model = (trainer.model.init_train_state(k_model).params if trainer.model is not None
              else None)
 
-    def act(p, m, o, n, k):
-        return trainer.act(p, m, o, k, deterministic=True, noise_model=n)[0]
+    act = trainer.test_action
 
     def dispatch_only(fp, fm, o, n, k):
         return fp[:2] + fm[:1].sum() + k[:1].astype(fp.dtype)  # sac: no model, fm empty

@@ -95,8 +95,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
     nm = jax.tree.map(one, state.env.info["noise_model"])
     params = jax.tree.map(first, state.params)
     mp = jax.tree.map(first, state.model.params) if state.model is not None else None
-    act = jax.jit(lambda p, m, o, n, k: trainer.act(p, m, o, k, deterministic=True,
-                                                    noise_model=n)[0])
+    act = jax.jit(trainer.test_action)
     jax.block_until_ready(act(params, mp, obs, nm, jax.random.PRNGKey(0)))
     lat = []
     for i in range(200):

@@ -353,8 +353,7 @@ def _measure_ct(plan: Plan, algo: str, deployed: bool | None = None) -> float:
         if deployed is None:
             deployed = jax.default_backend() != "cpu"
         if not deployed:  # a jitted Trainer.act: the faster step on a CPU
-            fn = jax.jit(lambda p, m, o, n, k: trainer.act(p, m, o, k, deterministic=True,
-                                                           noise_model=n)[0])
+            fn = jax.jit(trainer.test_action)
             args = lambda i: (ts.params, mp, obs, nm, jax.random.PRNGKey(i))  # noqa: E731
         else:  # on an accelerator the deployed step (eirm_jax.deploy: 0.34 against 0.47 ms, H200)
             from eirm_jax.deploy import DeployedPolicy
