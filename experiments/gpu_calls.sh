@@ -10,6 +10,7 @@
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh camera_env   # issue 12: the cameras and the env at 4,096 envs
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
+#     bash experiments/gpu_calls.sh scaling      # issue 12: env steps/s and frames/s against envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
 #     bash experiments/gpu_calls.sh fused        # issue 12: the fused Pallas camera, tested, timed
 #     bash experiments/gpu_calls.sh repro        # issue 11: the office reproduction, one call
@@ -192,6 +193,20 @@ fused)
     echo "== bench_act"; timeout 75 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32,bfloat16 --profile /tmp/actprof --json "$OUT/bench_act.json"
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
+  } > "$OUT/log.txt" 2>&1
+  ;;
+scaling)
+  # issue 12 item 5: where each stage saturates, with the fused camera the env uses on a GPU:
+  # env steps/s (with the camera, and physics alone) and frames/s of the camera alone against
+  # the number of envs, 128 x 160 and 64 x 80; the fusion autotuner off (as for `fused`)
+  {
+    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
+    echo "== bench_env 256..8192, fused"; timeout 240 python experiments/bench_env.py \
+      --scene office --num-envs 256,1024,4096,8192 --steps 20 --cameras fused \
+      --json "$OUT/bench_env_scaling.json"
+    echo "== bench_render 1024..8192, fused"; timeout 200 python experiments/bench_render.py \
+      --scenes office --num-envs 1024,4096,8192 --sizes 128x160,64x80 --mjx-ray-max-envs 0 \
+      --only camera_fused --json "$OUT/bench_render_scaling.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 learner)
