@@ -197,16 +197,18 @@ fused)
   ;;
 scaling)
   # issue 12 item 5: where each stage saturates, with the fused camera the env uses on a GPU:
-  # env steps/s (with the camera, and physics alone) and frames/s of the camera alone against
-  # the number of envs, 128 x 160 and 64 x 80; the fusion autotuner off (as for `fused`)
+  # frames/s of the camera alone and env steps/s (with the camera, and physics alone) against
+  # the number of envs; the fusion autotuner off (as for `fused`). ENVS, SIZES, RENDER_S and
+  # ENV_S shorten it (e.g. ENVS=1024,4096,8192 SIZES=128x160 for a call of about 4 minutes)
   {
     export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
-    echo "== bench_env 256..8192, fused"; timeout 240 python experiments/bench_env.py \
-      --scene office --num-envs 256,1024,4096,8192 --steps 20 --cameras fused \
-      --json "$OUT/bench_env_scaling.json"
-    echo "== bench_render 1024..8192, fused"; timeout 200 python experiments/bench_render.py \
-      --scenes office --num-envs 1024,4096,8192 --sizes 128x160,64x80 --mjx-ray-max-envs 0 \
-      --only camera_fused --json "$OUT/bench_render_scaling.json"
+    echo "== bench_render ${ENVS:-1024,4096,8192}, fused"; timeout ${RENDER_S:-200} python \
+      experiments/bench_render.py --scenes office --num-envs "${ENVS:-1024,4096,8192}" \
+      --sizes "${SIZES:-128x160,64x80}" --mjx-ray-max-envs 0 --only camera_fused \
+      --json "$OUT/bench_render_scaling.json"
+    echo "== bench_env ${ENVS:-256,1024,4096,8192}, fused"; timeout ${ENV_S:-240} python \
+      experiments/bench_env.py --scene office --num-envs "${ENVS:-256,1024,4096,8192}" \
+      --steps 20 --cameras fused --json "$OUT/bench_env_scaling.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 learner)
