@@ -60,7 +60,9 @@ def write_video(path: str, env, totals, traces, alert_limit, title: str,
                 if t % stride == 0 or t == max(lengths[i], 1) - 1]
 
     fig, (ax_cam, ax_map, ax_pl) = plt.subplots(
-        1, 3, figsize=(15, 4.6), gridspec_kw={"width_ratios": [1, 1.25, 0.9]})
+        1, 3, figsize=(17, 4.6), gridspec_kw={"width_ratios": [1, 1.25, 0.9]})
+    # room right of the map for its legends (scene markers, paths), which sit outside its axes
+    fig.subplots_adjust(left=0.02, right=0.98, wspace=0.62)
     artists = {}
 
     def setup(i):
@@ -96,7 +98,7 @@ def write_video(path: str, env, totals, traces, alert_limit, title: str,
             artists["pl"], = ax_pl.plot([], [], color="tab:blue", label="PL")
             ax_pl.legend(fontsize=7, loc="upper right")
         ax_pl.set_xlabel("decision step")
-        ax_pl.set_ylabel("m")
+        ax_pl.set_ylabel("protection level (m)")
         ax_pl.set_title("protection level against alert limit", fontsize=8)
         fig.suptitle(title, fontsize=9)
 
