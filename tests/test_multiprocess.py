@@ -83,10 +83,13 @@ class Launched:
         """Process i's stdout, less gloo's lines (one per connection). Gloo prints them from
         several C++ threads, unsynchronised, so two can interleave mid-line ("[Gloo] Rank [Gloo]
         Rank 1 is connected ...", then "1 is connected to 1 peer ranks. ..."): every line with a
-        piece of one is dropped."""
+        piece of one is dropped, and so is a line that is only a number, the tail of a split
+        "... Expected number of connected peer ranks is : 7" (seen once under load, session
+        11: process 1's stdout was "7\n"; the train CLI never prints a bare number)."""
         text = (self.tmp / f"{self.name}.{i}.out").read_text()
         return "".join(line for line in text.splitlines(True)
-                       if "[Gloo]" not in line and "connected peer ranks" not in line)
+                       if "[Gloo]" not in line and "connected peer ranks" not in line
+                       and not line.strip().isdigit())
 
     def err(self, i):
         return (self.tmp / f"{self.name}.{i}.err").read_text()
