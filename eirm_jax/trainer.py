@@ -310,14 +310,15 @@ class Trainer:
                 info["report"] = self.report(model_params, obs["state"], z, action, noise_model)
         return action, z, info
 
-    # ------------------------------------------------------------------ world model
     def test_action(self, params: AgentParams, model_params, obs, noise_model, rng):
-        """The test protocol's action (E, A): `act` with the actor's mean and, for the eirm
-        family, the monitor and shield over the candidates; what `evaluate`, the deployed step
-        (`eirm_jax.deploy`) and the act benchmarks time."""
+        """The test protocol's action (E, A) alone: `act` with the actor's mean and, for the
+        eirm family, the monitor and shield over the candidates. The deployed step
+        (`eirm_jax.deploy`), reproduce's CT and the act benchmarks time it; `evaluate` calls
+        `act` itself, as it also logs the monitor's report."""
         return self.act(params, model_params, obs, rng, deterministic=True,
                         noise_model=noise_model)[0]
 
+    # ------------------------------------------------------------------ world model
     def _model_batch(self, ts: TrainState, rng) -> WorldModelBatch:
         m = self.model.config
         n, b = m.ensemble_size, m.batch_size

@@ -352,7 +352,7 @@ def _measure_ct(plan: Plan, algo: str, deployed: bool | None = None) -> float:
         mp = ts.model.params if ts.model is not None else None
         if deployed is None:
             deployed = jax.default_backend() != "cpu"
-        if not deployed:  # a jitted Trainer.act: the faster step on a CPU
+        if not deployed:  # a jitted Trainer.test_action: the faster step on a CPU
             fn = jax.jit(trainer.test_action)
             args = lambda i: (ts.params, mp, obs, nm, jax.random.PRNGKey(i))  # noqa: E731
         else:  # on an accelerator the deployed step (eirm_jax.deploy: 0.34 against 0.47 ms, H200)
