@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Optional
 
 from envs import noise as noise_lib
@@ -210,6 +211,10 @@ class TrainConfig:
     """Confidence level: k_conf = Phi^-1(1 - eta / 2)."""
     alert_limit: Optional[float] = None
     """AL in metres; default the scene's (0.5 static, 0.3 dynamic)."""
+    goal_distance_scale: Optional[float] = None
+    """d_max of eq. 7 in metres (goal-distance feature = distance / d_max) for every scene the
+    agent trains or is tested in; default the largest diagonal of the training scenes, so that
+    office, canteen and a zero-shot maze all read the goal distance on one scale."""
     risk_form: str = "probability"
     """EIRM form: probability (default), ratio (sign-corrected eq. 25) or paper (verbatim)."""
     shield: Optional[bool] = None
@@ -369,6 +374,9 @@ def validate(c: TrainConfig) -> None:
         refuse("time_limit_s", c.time_limit_s, "> 0")
     if c.alert_limit is not None and not c.alert_limit > 0:
         refuse("alert_limit", c.alert_limit, "> 0")
+    if c.goal_distance_scale is not None and not (math.isfinite(c.goal_distance_scale)
+                                                  and c.goal_distance_scale > 0):
+        refuse("goal_distance_scale", c.goal_distance_scale, "a finite number > 0 (metres)")
     if not 0 <= c.epsilon <= 1:
         refuse("epsilon", c.epsilon, "0 <= epsilon <= 1")
     if c.beta_init < 0:

@@ -113,7 +113,8 @@ def make_evaluator(trainer, episodes: int, scene: Optional[str] = None,
     if key in trainer.evaluators:  # kept with the trainer's programs (trainer.programs)
         return trainer.evaluators[key]
     env = envs.make(scene or c.scene_list[0], image_height=c.image_height,
-                    image_width=c.image_width, noise=c.noise, render=not random_policy)
+                    image_width=c.image_width, noise=c.noise, render=not random_policy,
+                    goal_distance_scale=trainer.goal_distance_scale)
 
     def act(params, carry, obs, noise_model, k):
         if random_policy:

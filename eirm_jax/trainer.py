@@ -104,8 +104,12 @@ class Trainer:
         self.config = c = config
         self.traces = collections.Counter()  # how often each jitted entry point was traced
         self.evaluators: dict = {}  # test loops made by evaluate.make_evaluator, reused
+        # eq. 7's d_max: one scale for every scene this agent trains or is tested in
+        self.goal_distance_scale = (c.goal_distance_scale if c.goal_distance_scale is not None
+                                    else max(envs.scene_diagonal(n) for n in c.scene_list))
         self.scene_envs = [envs.make(name, image_height=c.image_height,
-                                     image_width=c.image_width, noise=c.noise)
+                                     image_width=c.image_width, noise=c.noise,
+                                     goal_distance_scale=self.goal_distance_scale)
                            for name in c.scene_list]
         self.num_envs = c.num_envs
         # one scene: a vmap of AutoReset over the envs; several: an env group per scene
@@ -114,9 +118,6 @@ class Trainer:
         self.env = envs.AutoReset(self.scene_envs[0])
         self.vec = None if len(sizes) == 1 else envs.SceneGroups(self.scene_envs, sizes)
         self.base_env = self.scene_envs[0]  # what the scenes share: the task config, regimes
-        # eq. 7's d_max of each env's scene, for the synthetic rollouts' reward and success
-        self.env_d_max = np.repeat(np.array([e.d_max for e in self.scene_envs], np.float32),
-                                   sizes)
         self.state_size = envs.STATE_SIZE
         # several seeds are one vmapped program: their encoders run as a loop of plain
         # convolutions (eirm_jax.networks.unrolled_under_vmap), not as grouped ones
@@ -210,16 +211,6 @@ class Trainer:
         if self.vec is not None:
             return self.vec.step(env_state, action, regime)
         return jax.vmap(self.env.step, in_axes=(0, 0, None))(env_state, action, regime)
-
-    def source_d_max(self, env_in_group: jax.Array):
-        """Eq. 7's d_max of the scenes of sampled envs, given as (G, n) indices within the
-        replay's G groups (`RealBuffer.sample_index`): flat (G * n,) with several scenes, the
-        one scene's number otherwise."""
-        if self.vec is None:
-            return self.base_env.d_max
-        g = env_in_group.shape[0]
-        index = jnp.arange(g)[:, None] * (self.num_envs // g) + env_in_group
-        return jnp.asarray(self.env_d_max)[index.reshape(-1)]
 
     # ------------------------------------------------------------------ the monitor
     def bias_variance(self, noise_model) -> jax.Array:
@@ -369,7 +360,7 @@ class Trainer:
         source_ended = t.terminal  # (1) above
         mparams = ts.model.params
         noise_model = self.regimes.model(t.regime)  # the source episodes' declared noise
-        d_max = self.source_d_max(env)  # (R,) with several scenes, else a number
+        d_max = self.goal_distance_scale  # eq. 7's, one for all the agent's scenes
 
         context = self.model_context(noise_model)
         dd = GOAL_DISTANCE

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import io
 
 # mujoco-mjx announces on stdout that its optional Warp backend is missing ("Failed to import
@@ -20,7 +21,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 
 from envs.errors import invalid
 from envs.nav_env import STATE_FIELDS, STATE_SIZE, EnvConfig, NavEnv, State
-from envs.scene import MoverSpec, SceneSpec
+from envs.scene import MoverSpec, SceneGeometry, SceneSpec, load_model
 from envs.scenes import BUILTIN_SCENES
 from envs.wrappers import AutoReset, GroupedState, SceneGroups
 
@@ -59,6 +60,16 @@ def make_config(**overrides) -> EnvConfig:
     return dataclasses.replace(EnvConfig(), **overrides)
 
 
+@functools.lru_cache(maxsize=None)
+def _diagonal(spec: SceneSpec) -> float:
+    return SceneGeometry(spec, load_model(spec)).diagonal
+
+
+def scene_diagonal(name: str) -> float:
+    """The diagonal (m) of the registered scene `name`'s bounds: its default d_max of eq. 7."""
+    return _diagonal(scene_spec(name))
+
+
 def make(name: str, **overrides) -> NavEnv:
     """Builds the registered scene `name` with `EnvConfig` fields overridden by keyword."""
     spec = scene_spec(name)
@@ -71,5 +82,5 @@ for _spec in BUILTIN_SCENES:
 __all__ = [
     "AutoReset", "EnvConfig", "GroupedState", "MoverSpec", "NavEnv", "STATE_FIELDS", "STATE_SIZE",
     "SceneGroups", "SceneSpec", "State", "default_config", "make", "make_config", "register",
-    "registered", "scene_spec",
+    "registered", "scene_diagonal", "scene_spec",
 ]

@@ -115,6 +115,11 @@ class EnvConfig:
     """Margin of the state constraint h(s) = clearance - margin (cost c = 1 when h <= 0)."""
     success_radius: float = 0.5
     """Success when the true distance to the goal is at most this (m)."""
+    goal_distance_scale: Optional[float] = None
+    """d_max of eq. 7 (m): the goal-distance feature is the distance over this. None takes the
+    scene's diagonal. An agent keeps one scale for all its scenes (eirm_jax.trainer sets it to
+    the largest diagonal of its training scenes), so that in a scene it meets zero-shot one
+    feature value still means the distance it trained with."""
     min_start_goal_distance: Optional[float] = None
     """Minimum start-goal distance (m); None takes the scene's default."""
     start_clearance: float = 0.47
@@ -156,6 +161,11 @@ class EnvConfig:
             need(getattr(self, f) >= 0, f, ">= 0")
         need(self.min_start_goal_distance is None or self.min_start_goal_distance >= 0,
              "min_start_goal_distance", "None or >= 0")
+        need(self.goal_distance_scale is None or (
+            isinstance(self.goal_distance_scale, (int, float, np.floating))
+            and not isinstance(self.goal_distance_scale, bool)
+            and np.isfinite(self.goal_distance_scale) and self.goal_distance_scale > 0),
+            "goal_distance_scale", "None or a finite number > 0 (metres)")
         for f in ("render", "goal_marker", "random_bias_sign", "physics_contacts"):
             need(isinstance(getattr(self, f), bool), f, "True or False")
         need(self.camera_method in ("auto",) + CAMERA_METHODS, "camera_method",
@@ -304,7 +314,8 @@ class NavEnv:
         self.start_points = starts[usable]
         self.goal_points = goals
         self.min_start_goal_distance = float(min_dist)
-        self.d_max = geo.diagonal
+        self.d_max = (geo.diagonal if config.goal_distance_scale is None
+                      else float(config.goal_distance_scale))
         self._goal_mocap = geo.goal_mocap
         self._mover_mocap = geo.mover_mocap
         self._mover_z = geo.mover_height

@@ -215,6 +215,12 @@ def test_bad_names_and_overrides():
         envs.make("office", fov_deg=400)
     with pytest.raises(ValueError, match="camera_method=.sometimes.*auto, reference, culled, fused"):
         envs.make("office", camera_method="sometimes")
+    for bad in (0.0, -3.0, float("nan"), True):
+        with pytest.raises(ValueError, match=r"goal_distance_scale=.*finite number > 0"):
+            envs.make("office", goal_distance_scale=bad, render=False)
+    # eq. 7's d_max: the scene's diagonal unless the agent's one scale is given
+    assert envs.make("office", render=False).d_max == envs.scene_diagonal("office")
+    assert envs.make("office", goal_distance_scale=20, render=False).d_max == 20.0
     # "auto": the culled camera on a CPU backend, the fused one on a CUDA GPU where it can
     # render the scene, else the reference path
     auto = envs.make("office", image_height=64, image_width=80)

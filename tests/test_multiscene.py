@@ -66,16 +66,18 @@ def test_one_agent_trains_on_office_and_canteen_and_is_tested_in_each(tmp_path):
         assert np.isfinite(r["loss_critic"]), r
 
     from eirm_jax.config import resolve
+    from eirm_jax.evaluate import make_evaluator
 
     trainer = Trainer(resolve(cfg, "cpu")[0])
     assert trainer.vec.sizes == (2, 2)
+    # one eq.-7 d_max for the agent: the larger diagonal (the canteen's), in both env groups,
+    # in the synthetic rollouts and in a scene tested zero-shot
     office, canteen = (envs.make(s, **SIZE) for s in ("office", "canteen"))
-    np.testing.assert_allclose(trainer.env_d_max, [office.d_max] * 2 + [canteen.d_max] * 2)
-    assert office.d_max != canteen.d_max
-    # synthetic rollouts score each source transition with its own scene's d_max: replay
-    # indices (group, env within group) over 2 groups of 2 envs map to envs 0-1 / 2-3
-    np.testing.assert_allclose(trainer.source_d_max(jnp.array([[0, 1, 1], [0, 1, 0]])),
-                               [office.d_max] * 3 + [canteen.d_max] * 3)
+    assert canteen.d_max > office.d_max  # each scene's own diagonal, when built alone
+    assert trainer.goal_distance_scale == canteen.d_max
+    assert [e.d_max for e in trainer.scene_envs] == [canteen.d_max] * 2
+    maze_env = make_evaluator(trainer, 2, "maze")[1]
+    assert maze_env.d_max == canteen.d_max != envs.make("maze", **SIZE).d_max
     assert trainer.config.alert_limit == 0.3  # the stricter of the two scenes' AL
 
 
@@ -85,7 +87,8 @@ def test_bad_scene_lists_are_refused(capsys, tmp_path):
     cases = [(["--scene", "office,maze"], "maze is held out"),
              (["--scene", "office,office"], "--scene='office,office'"),
              (["--scene", "office,moon"], "--scene='office,moon'"),
-             (["--scene", "office,canteen", "--num-envs", "3"], "--num-envs=3")]
+             (["--scene", "office,canteen", "--num-envs", "3"], "--num-envs=3"),
+             (["--goal-distance-scale", "0"], "--goal-distance-scale=0.0 is invalid")]
     for args, message in cases:
         assert main(args + ["--out", str(tmp_path / "x")]) == 2, args
         err = capsys.readouterr().err
