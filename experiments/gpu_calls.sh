@@ -25,11 +25,12 @@ export PYTHONUNBUFFERED=1
 { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log -1 --format=%H 2>/dev/null
   python3 -c "import jax; print(jax.__version__, jax.devices())"; date -u; } > "$OUT/gpu.txt" 2>&1
 
-# eirm, 3 seeds, under concurrent_runs: $1 its deadline flags, $2 the training flags
+# eirm, 3 seeds (SEEDS), 100k env steps (TOTAL), under concurrent_runs: $1 its deadline flags,
+# $2 the training flags
 train_eirm() {
   python experiments/concurrent_runs.py --out /tmp/w/runs --pack "$OUT/runs.tar.gz" --video "$OUT" \
-    $1 --common "$2 --seeds 0,1,2 --no-checkpoint-buffers --checkpoint-every 100000
-                 --total-steps 100000" --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
+    $1 --common "$2 --seeds ${SEEDS:-0,1,2} --no-checkpoint-buffers --checkpoint-every 100000
+                 --total-steps ${TOTAL:-100000}" --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
 }
 
 # the deployed step at batch 1, without and with XLA's command buffers (CUDA graphs) for every
