@@ -248,7 +248,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|quick|fused" >&2; exit 2
+  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
