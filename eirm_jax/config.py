@@ -201,6 +201,10 @@ class TrainConfig:
     """Compute dtype of the encoder's convolutions and projection: float32 or bfloat16
     (parameters, gradients, optimiser states and everything after the layer norm stay float32);
     default bfloat16 on a GPU (1.4x the training rate on an H100), float32 on CPU."""
+    flat_optimizer: bool = False
+    """Run each Adam optimiser over one flat vector of its parameters (optax.flatten): a few large
+    elementwise kernels per update in place of several per parameter array, the same arithmetic
+    (issue 12's fewer, larger kernels; its rate is measured by experiments/bench_train.py)."""
 
     # ---------------------------------------------------------------- EIRM (eq. 19-29)
     lam: float = 0.2

@@ -126,9 +126,11 @@ class Trainer:
                                   encoder_dtype=c.encoder_dtype, kernel_size=c.kernel_size,
                                   unroll_seeds=len(c.seed_list) > 1)
         self.target_entropy = -float(ACTION_SIZE)
-        self.critic_tx = optax.adam(c.critic_lr)
-        self.actor_tx = optax.adam(c.actor_lr)
-        self.alpha_tx = optax.adam(c.alpha_lr)
+        adam = ((lambda lr: optax.flatten(optax.adam(lr))) if c.flat_optimizer
+                else optax.adam)  # --flat-optimizer: one flat vector per optimiser
+        self.critic_tx = adam(c.critic_lr)
+        self.actor_tx = adam(c.actor_lr)
+        self.alpha_tx = adam(c.alpha_lr)
         self.rows = c.buffer_size // c.num_envs
         if self.rows < 8 + c.n_step:
             raise ValueError(f"--buffer-size={c.buffer_size} is invalid for "

@@ -40,13 +40,15 @@ def update_flops(trainer) -> float:
 
 
 def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None,
-          encoder_dtype="float32", batch_size=None, seeds=1, n_step=3, profile_dir=None):
+          encoder_dtype="float32", batch_size=None, seeds=1, n_step=3, profile_dir=None,
+          flat_optimizer=False):
     cfg, _ = resolve(TrainConfig(
         scene=scene, algo=algo, noise="normal", num_envs=num_envs, image_height=height,
         image_width=width, iterations_per_chunk=iterations,
         updates_per_iteration=max(1, int(round(num_envs * utd))), warmup_steps=0,
         encoder_dtype=encoder_dtype, total_steps=iterations * num_envs * chunks,
         batch_size=batch_size, n_step=n_step, out="/tmp/bench_train",
+        flat_optimizer=flat_optimizer,
         seeds=",".join(str(i) for i in range(seeds)) if seeds > 1 else None),
         jax.default_backend())
     trainer = Trainer(cfg)
@@ -81,7 +83,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
                gradient_samples_per_s=iterations * cfg.updates_per_iteration * cfg.batch_size
                * seeds / t,
                compile_chunk_s=t_compile, init_s=t_init, critic_loss_finite=bool(np.isfinite(loss)),
-               devices=devices or 1, encoder_dtype=encoder_dtype,
+               devices=devices or 1, encoder_dtype=encoder_dtype, flat_optimizer=flat_optimizer,
                device=jax.devices()[0].device_kind)
     # what the learner's rate means in arithmetic: FLOPs per update x updates/s, all seeds
     flops = update_flops(trainer)
@@ -158,6 +160,8 @@ def main(argv=None):
                    help="encoder compute dtype(s), comma-separated: float32, bfloat16")
     p.add_argument("--batch-size", default="256", help="comma-separated batch sizes")
     p.add_argument("--seeds", default="1", help="comma-separated seed counts (vmapped)")
+    p.add_argument("--flat-optimizer", action="store_true",
+                   help="each Adam over one flat parameter vector (TrainConfig.flat_optimizer)")
     p.add_argument("--json", default=None)
     p.add_argument("--devices", type=int, default=None,
                    help="shard over this many devices (multi-GPU scaling); default: unsharded")
@@ -188,18 +192,20 @@ def main(argv=None):
                         for seeds in [int(k) for k in args.seeds.split(",")]:
                             row = bench(algo, n, args.iterations, args.chunks, args.height,
                                         args.width, args.scene, utd, args.devices, dtype, batch,
-                                        seeds, profile_dir=args.profile)
+                                        seeds, profile_dir=args.profile,
+                                        flat_optimizer=args.flat_optimizer)
                             rows.append(row)
                             print(json.dumps(row), flush=True)
                             if args.json:
                                 with open(args.json, "w") as f:
                                     json.dump(rows, f, indent=1)
-    print("\n| algo | envs | HxW | encoder | seeds | batch | updates/iter | env steps/s "
+    print("\n| algo | envs | HxW | encoder | flat opt | seeds | batch | updates/iter | env steps/s "
           "| updates/s | gradient samples/s | learner TFLOP/s | compile (s) | act latency |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['algo']} | {r['num_envs']} | {r['height']}x{r['width']} | "
-              f"{r['encoder_dtype']} | {r['seeds']} | {r['batch_size']} | "
+              f"{r['encoder_dtype']} | {'yes' if r['flat_optimizer'] else 'no'} | "
+              f"{r['seeds']} | {r['batch_size']} | "
               f"{r['updates_per_iteration']} | "
               f"{r['env_steps_per_s']:,.0f} | {r['updates_per_s']:,.0f} | "
               f"{r['gradient_samples_per_s']:,.0f} | {r['learner_tflop_per_s']:.1f} | "

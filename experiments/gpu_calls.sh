@@ -232,6 +232,8 @@ learner)
     fi
     echo "== bench_train, batch 256, 3 seeds"; train_rows 90 experiments/bench_train.py 256 3 \
       bench_train_s3.json
+    echo "== bench_train, batch 256, flat optimiser"; train_rows 80 experiments/bench_train.py \
+      256 1 bench_train_flat.json --flat-optimizer
     echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32 --json "$OUT/bench_act.json"
     echo "== bench_train, batch 1024"; train_rows 90 experiments/bench_train.py 1024 1 \

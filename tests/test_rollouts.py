@@ -97,3 +97,27 @@ def test_latent_model_rollouts_carry_a_next_latent_to_the_batch(setup):
     assert np.isfinite(float(base)) and float(update(moved, key)[1]["loss/critic"]) != float(base)
     plain = Trainer(dataclasses.replace(cfg, model_latent=False))
     assert jax.eval_shape(plain.init, jax.random.PRNGKey(0)).virtual.next_latent is None
+
+
+def test_flat_optimizer_updates_as_the_plain_one(setup):
+    """--flat-optimizer (optax.flatten around each Adam): the optimiser states are one vector
+    each, and one update from the same state moves every parameter as the per-array Adam does."""
+    import dataclasses
+
+    trainer, ts, rollouts = setup
+    flat = Trainer(dataclasses.replace(trainer.config, flat_optimizer=True))
+    ts = _fill(ts, 0.5, 0.5, 0)
+    ts = ts.replace(virtual=rollouts(ts, jax.random.PRNGKey(1)))
+    fs = jax.jit(flat.init)(jax.random.PRNGKey(0)).replace(real=ts.real, virtual=ts.virtual,
+                                                           model=ts.model)
+    leaves = lambda t: jax.tree.leaves(t)  # noqa: E731
+    assert len(leaves(fs.critic_opt)) < len(leaves(ts.critic_opt)) / 4  # flat vectors, not trees
+    key = jax.random.PRNGKey(3)
+    plain_ts, plain_m = jax.jit(trainer._update)(ts, key)
+    flat_ts, flat_m = jax.jit(flat._update)(fs, key)
+    assert float(flat_m["loss/critic"]) == pytest.approx(float(plain_m["loss/critic"]), rel=1e-6)
+    moved = [np.abs(np.asarray(a) - np.asarray(b)).max()
+             for a, b in zip(leaves(plain_ts.params), leaves(ts.params))]
+    assert max(moved) > 1e-4  # the update moved the parameters ...
+    for a, b in zip(leaves(flat_ts.params), leaves(plain_ts.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)  # ... alike
