@@ -362,7 +362,8 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
                 totals, _ = evaluate(jax.random.PRNGKey(10_000 + seed), regime)
                 totals = jax.block_until_ready(totals)
                 row = dict(step=0, seed=seed, noise=noise, scene=scene, algo=ec.controller,
-                           **summarize(totals), wall_s=time.perf_counter() - t0)
+                           camera=f"{height}x{width}", **summarize(totals),
+                           wall_s=time.perf_counter() - t0)
                 rows.append(row)
                 log(f"{scene:>8} {noise:>7} seed {seed}: SR {row['success_rate']:.2f}  "
                     f"CR {row['collision_rate']:.2f}  AV {row['average_velocity']:.2f} m/s  "

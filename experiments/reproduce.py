@@ -109,6 +109,7 @@ class Plan:
     jobs: int = 1
     method_only: bool = False  # a --jobs worker: train and test its one method, no report
     maze: bool = True  # a --jobs worker of an ablation skips the maze test
+    controller_camera: str = "128x160"  # MPC-CBF's camera (it sights the goal marker), HxW
 
     @property
     def learners(self) -> tuple[str, ...]:
@@ -141,6 +142,9 @@ def parse(argv=None) -> Plan:
                          "no more than its --total-steps, and several --jobs share the memory)")
     ap.add_argument("--jobs", type=int, default=1,
                     help="methods trained and tested at once, one process each (default 1)")
+    ap.add_argument("--controller-camera", default="128x160", metavar="HxW",
+                    help="the camera MPC-CBF sights the goal marker with (default the paper's "
+                         "128x160; a smaller one makes its test practical on a CPU)")
     ap.add_argument("--method-only", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--no-maze", dest="maze", action="store_false", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -165,10 +169,17 @@ def parse(argv=None) -> Plan:
         v = getattr(a, flag)
         if v is not None and v <= 0:
             refuse(flag, v, "a positive integer")
+    try:
+        height, width = (int(v) for v in a.controller_camera.lower().split("x"))
+    except ValueError:
+        height = width = 0
+    if height <= 0 or width <= 0:
+        refuse("controller_camera", a.controller_camera,
+               "HxW with positive integers, e.g. 128x160")
     return Plan(a.scene, seeds, algos, ablations, pathlib.Path(a.out), a.smoke,
                 a.episodes or (2 if a.smoke else 100), a.maze_episodes or (2 if a.smoke else 20),
                 a.total_steps, a.time_limit_s, a.checkpoint_buffers, a.buffer_size, a.jobs,
-                a.method_only, a.maze)
+                a.method_only, a.maze, f"{height}x{width}")
 
 
 # ----------------------------------------------------------------------------- stages
@@ -225,8 +236,13 @@ def train(plan: Plan, algo: str, log) -> dict:
     resume = cfg.resume
     log(f"{algo}: {'resuming' if resume else 'training'} in {d}")
     summary = run(cfg, log=lambda m: log(f"  {algo}: {m}"))
+    # the chunks' own time over every call that trained this run (metrics.jsonl keeps a resumed
+    # run's earlier rows); total_s and train_loop_s are this call's alone
+    first = cfg.seed_list[0]
+    chunks_s = sum(r.get("wall_s", 0.0) for r in summary["metrics"] if r["seed"] == first)
     record = {"algo": algo, "out": str(d), "total_s": summary["total_s"],
-              "train_loop_s": summary["train_loop_s"], "chunks": summary["chunks"],
+              "train_loop_s": summary["train_loop_s"], "train_chunks_s": chunks_s,
+              "chunks": summary["chunks"],
               "final_step": summary["final_eval"][0]["step"] if summary["final_eval"] else None,
               "resumed": resume, "device": _device()}  # where it trained
     from eirm_jax.checkpoint import write_text_atomic
@@ -242,12 +258,14 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
     out = d / "maze.jsonl"
     if out.is_file():
         rows = read_rows(out, last_step=False)
-        if algo in CONTROLLERS or {r["step"] for r in rows} == {_final_step(d)}:
+        if (_same_camera(plan, rows) if algo in CONTROLLERS
+                else {r["step"] for r in rows} == {_final_step(d)}):
             return rows  # rows of the run as it stands (a resumed run is tested again)
     if algo in CONTROLLERS:  # run_evaluation writes `out` atomically
         rows = run_evaluation(EvalConfig(controller=algo, scenes="maze", noise=",".join(LEVELS),
                                          episodes=plan.maze_episodes,
-                                         seeds=",".join(map(str, plan.seeds)), out=str(out)),
+                                         seeds=",".join(map(str, plan.seeds)), out=str(out),
+                                         camera=plan.controller_camera),
                               log=lambda m: None,
                               controller_config=smoke_controller() if plan.smoke else None)
     else:
@@ -257,6 +275,12 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
     log(f"{algo}: maze zero-shot SR " + " / ".join(
         f"{np.mean([r['success_rate'] for r in rows if r['noise'] == lvl]):.2f}" for lvl in LEVELS))
     return rows
+
+
+def _same_camera(plan: Plan, rows: list[dict]) -> bool:
+    """Whether a controller's stored test rows were taken with the plan's camera (rows from
+    before the rows named theirs were taken with the default, 128 x 160)."""
+    return bool(rows) and all(r.get("camera", "128x160") == plan.controller_camera for r in rows)
 
 
 def _final_step(run_dir: pathlib.Path):
@@ -271,12 +295,16 @@ def controller_test(plan: Plan, algo: str, log) -> list[dict]:
     d.mkdir(parents=True, exist_ok=True)
     out = d / "eval.jsonl"
     if out.is_file():
-        return read_rows(out)
+        rows = read_rows(out)
+        if _same_camera(plan, rows):
+            return rows
+        log(f"{algo}: {out} was tested with another camera; testing again")
     log(f"{algo}: testing ({plan.episodes} episodes x {len(LEVELS)} levels x "
-        f"{len(plan.seeds)} seeds)")
+        f"{len(plan.seeds)} seeds, camera {plan.controller_camera})")
     return run_evaluation(EvalConfig(controller=algo, scenes=plan.scene, noise=",".join(LEVELS),
                                      episodes=plan.episodes,
-                                     seeds=",".join(map(str, plan.seeds)), out=str(out)),
+                                     seeds=",".join(map(str, plan.seeds)), out=str(out),
+                                     camera=plan.controller_camera),
                           log=lambda m: None,
                           controller_config=smoke_controller() if plan.smoke else None)
 
@@ -290,11 +318,14 @@ def computing_time(plan: Plan, algo: str) -> float:
     from eirm_jax.checkpoint import write_text_atomic
 
     f = plan.out / "runs" / f"{plan.scene}_{algo}" / "ct.json"
+    camera = {"camera": plan.controller_camera} if algo in CONTROLLERS else {}
     if f.is_file():
-        return json.loads(f.read_text())["ct_s"]
+        stored = json.loads(f.read_text())
+        if algo not in CONTROLLERS or stored.get("camera", "128x160") == plan.controller_camera:
+            return stored["ct_s"]
     f.parent.mkdir(parents=True, exist_ok=True)
     ct = _measure_ct(plan, algo)
-    write_text_atomic(f, json.dumps({"ct_s": ct, "device": _device()}))
+    write_text_atomic(f, json.dumps({"ct_s": ct, "device": _device(), **camera}))
     return ct
 
 
@@ -325,7 +356,9 @@ def _measure_ct(plan: Plan, algo: str, deployed: bool | None = None) -> float:
         from eirm_jax import mpc_cbf
 
         controller = smoke_controller() if plan.smoke else mpc_cbf.MPCCBFConfig()
-        size = dict(image_height=8, image_width=10) if plan.smoke else {}  # the paper's camera
+        height, width = (int(v) for v in plan.controller_camera.split("x"))
+        size = (dict(image_height=8, image_width=10) if plan.smoke
+                else dict(image_height=height, image_width=width))
         env = envs.make(plan.scene, render=controller.goal_sighting, **size)
         _, init, act = mpc_cbf.make_policy(env, controller)
         # jitted: an eager vmap of the MJX reset dispatches its ops one by one (23 s on the CPU)
@@ -584,7 +617,8 @@ def worker_command(plan: Plan, algo: str) -> list[str]:
     """The command line of the --jobs worker that trains (or tests) `algo` alone."""
     cmd = [sys.executable, "-m", "experiments.reproduce", "--method-only", "--scene", plan.scene,
            "--seeds", ",".join(map(str, plan.seeds)), "--algos", algo, "--out", str(plan.out),
-           "--episodes", str(plan.episodes), "--maze-episodes", str(plan.maze_episodes)]
+           "--episodes", str(plan.episodes), "--maze-episodes", str(plan.maze_episodes),
+           "--controller-camera", plan.controller_camera]
     for flag, value in (("--total-steps", plan.total_steps), ("--time-limit-s", plan.time_limit_s),
                         ("--buffer-size", plan.buffer_size)):
         if value is not None:
@@ -646,17 +680,46 @@ def method_stage(plan: Plan, log) -> None:
         maze_test(plan, algo, log)
 
 
+CALLS = "calls.jsonl"
+"""DIR's ledger: one row per reproduce call (its start, wall time, whether it wrote the report),
+also for a call that a timeout's SIGTERM or Ctrl-C ended, so that summary.json's wall_s_all_calls
+is the reproduction's time over every call that made it."""
+
+
+def _calls(plan: Plan) -> list[dict]:
+    f = plan.out / CALLS
+    return [json.loads(x) for x in f.read_text().splitlines() if x] if f.is_file() else []
+
+
 def reproduce(plan: Plan, log=print) -> dict:
+    plan.out.mkdir(parents=True, exist_ok=True)
+    if plan.method_only:
+        method_stage(plan, log)
+        return {}
+    t0 = time.perf_counter()
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+    def stop(signum, frame):  # a timeout's SIGTERM: leave through the ledger below
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    summary: dict = {}
+    try:
+        summary = _reproduce(plan, log, t0, sum(c["wall_s"] for c in _calls(plan)))
+        return summary
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        with open(plan.out / CALLS, "a") as f:
+            f.write(json.dumps({"started": started, "wall_s": time.perf_counter() - t0,
+                                "report": bool(summary)}) + "\n")
+
+
+def _reproduce(plan: Plan, log, t0: float, earlier_s: float) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
     from eirm_jax.checkpoint import write_text_atomic
 
-    t0 = time.perf_counter()
-    plan.out.mkdir(parents=True, exist_ok=True)
-    if plan.method_only:
-        method_stage(plan, log)
-        return {}
     if plan.jobs > 1:
         run_workers(plan, log)
     records, tests, maze, ct = {}, {}, {}, {}
@@ -682,10 +745,14 @@ def reproduce(plan: Plan, log=print) -> dict:
             "Mean (std over seeds); [paper] beside ours where the paper has the method. CT: "
             "seconds per 200-decision episode at batch 1 on this machine (no std: one "
             "measurement).\n\n")
+    if any(a in CONTROLLERS for a in plan.algos) and plan.controller_camera != "128x160":
+        head += (f"MPC-CBF sighted the goal marker with a {plan.controller_camera} camera "
+                 "(--controller-camera), not the paper's 128x160.\n\n")
     if records:  # the budget each learner reached (a --time-limit-s may stop one early)
-        head += "Training, env steps per seed (training loop time): " + ", ".join(
-            f"{a} {r['final_step']:,} ({r['train_loop_s']:.0f} s)" for a, r in records.items()
-            if r.get("final_step") is not None) + ".\n\n"
+        head += "Training, env steps per seed (the training chunks' time, every call): "
+        head += ", ".join(
+            f"{a} {r['final_step']:,} ({r.get('train_chunks_s', r['train_loop_s']):.0f} s)"
+            for a, r in records.items() if r.get("final_step") is not None) + ".\n\n"
     maze_tables = {a: summarize(rows, METRICS[:4]) for a, rows in maze.items()}
     text = (head + markdown(tables, METRICS, paper)
             + f"\n## Maze zero-shot ({plan.maze_episodes} episodes per level and seed)\n\n"
@@ -701,6 +768,9 @@ def reproduce(plan: Plan, log=print) -> dict:
                # the machine that assembled this report; each run's record says where it
                # trained, ct_devices where each CT was measured
                "device": _device(), "wall_s": time.perf_counter() - t0,
+               # this call's and every earlier call's (DIR/calls.jsonl)
+               "wall_s_all_calls": earlier_s + time.perf_counter() - t0,
+               "calls": len(_calls(plan)) + 1,
                "ct_devices": _ct_devices(plan, ct),
                "runs": records, "table4": tables, "maze": maze_tables, "ct_s": ct,
                "ablation_reward_ratios": ratios}

@@ -7,7 +7,7 @@ second call reuses everything. Its own file, so that the test suite's two worker
 import json
 import shutil
 
-from experiments.reproduce import SMOKE, _measure_ct, main, parse, run_config
+from experiments.reproduce import SMOKE, _measure_ct, _same_camera, main, parse, run_config
 
 FILES = ["table4.md", "fig5_training.png", "fig6_pl_al.png", "fig7_maze.png",
          "fig8_trajectories.png", "fig9_ablation.png", "summary.json"]
@@ -38,6 +38,12 @@ def test_reproduce_smoke_trains_resumes_tests_and_reuses(tmp_path):
     assert [(r["algo"], r["noise"], r["seed"]) for r in mpc] == [
         ("mpc_cbf", lv, 0) for lv in ("level0", "level1", "level2")]
     assert set(eirm[0]) <= set(mpc[0])
+    # the rows name the camera MPC-CBF sighted with; another --controller-camera tests again
+    assert {r["camera"] for r in mpc} == {"128x160"} and _same_camera(parse(args), mpc)
+    assert not _same_camera(parse(args + ["--controller-camera", "32x40"]), mpc)
+    assert main(args + ["--controller-camera", "32"]) == 2
+    calls = [json.loads(x) for x in (out / "calls.jsonl").read_text().splitlines()]
+    assert [c["report"] for c in calls] == [True]  # (a refused command line starts no call)
     assert set(summary["maze"]) == {"eirm", "mpc_cbf"}
     assert len(summary["ablation_reward_ratios"]["sac"]) == 5
     # CT of the deployed step (eirm_jax.deploy, what an accelerator times) from the same run
@@ -53,6 +59,11 @@ def test_reproduce_smoke_trains_resumes_tests_and_reuses(tmp_path):
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"]["eirm"]["resumed"] and summary["runs"]["eirm"]["final_step"] == steps
+    # the time over every call: the ledger's, and the chunks' of the resumed run's both calls
+    assert summary["calls"] == 2
+    assert summary["wall_s_all_calls"] >= summary["wall_s"] + calls[0]["wall_s"]
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert summary["runs"]["eirm"]["train_chunks_s"] == sum(r["wall_s"] for r in metrics)
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert sorted({r["step"] for r in metrics}) == list(range(steps // 3, steps + 1, steps // 3))
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # the finished run was reused
