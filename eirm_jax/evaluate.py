@@ -39,6 +39,9 @@ import numpy as np
 
 import envs
 
+PAPER_CAMERA = "128x160"
+"""The paper's camera, HxW: a controller's default (--camera)."""
+
 
 def make_episodes(env, episodes: int, act, init_carry=None, record: bool = False):
     """The jitted test loop for any controller: `run(params, rng, regime) -> (totals, traces)`.
@@ -200,7 +203,7 @@ class EvalConfig:
     out: Optional[str] = None
     """JSON-lines file for the results (replaced atomically); default <run>/test.jsonl, or
     <controller>_test.jsonl in the working directory."""
-    camera: str = "128x160"
+    camera: str = PAPER_CAMERA
     """With --controller: the camera's image size, HxW (MPC-CBF sights the goal marker with
     it). A trained run always uses the size it was trained at."""
     video: Optional[str] = None
@@ -325,6 +328,19 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
     return rows
 
 
+def parse_camera(flag: str, text: str) -> tuple[int, int]:
+    """An image size "HxW" as (H, W); anything else is refused by `flag`'s name."""
+    from eirm_jax.config import refuse
+
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        height = width = 0
+    if height <= 0 or width <= 0:
+        refuse(flag, text, f"HxW with positive integers, e.g. {PAPER_CAMERA}")
+    return height, width
+
+
 def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_config=None
                          ) -> list[dict]:
     from envs import noise as noise_lib
@@ -342,12 +358,7 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
     if not seeds:
         refuse("seeds", ec.seeds, "comma-separated integers")
     scenes = _names("scenes", ec.scenes, envs.registered()) if ec.scenes else ["office"]
-    try:
-        height, width = (int(v) for v in ec.camera.lower().split("x"))
-    except ValueError:
-        height = width = 0
-    if height <= 0 or width <= 0:
-        refuse("camera", ec.camera, "HxW with positive integers, e.g. 128x160")
+    height, width = parse_camera("camera", ec.camera)
     log(f"{ec.controller}: {ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise "
         f"level, camera {height}x{width}")
     rows = []

@@ -49,7 +49,7 @@ from experiments.tables import markdown, read_rows, summarize  # noqa: E402
 METHODS = ("sac", "sac_lag", "mbpo", "smbpo", "mpc_cbf", "eirm")
 ABLATIONS = ("eirm_wo_nu", "eirm_wo_eu", "mbpo")  # Fig. 9: w/o NU, w/o EU, w/o EIRM
 LEVELS = ("level0", "level1", "level2")
-from eirm_jax.evaluate import CONTROLLERS  # noqa: E402  (the non-learning methods)
+from eirm_jax.evaluate import CONTROLLERS, PAPER_CAMERA, parse_camera  # noqa: E402
 
 # Table IV of the paper, scenario (a) office and (b) canteen: {method: {level: {metric: mean}}}.
 _PAPER_ROWS = {
@@ -109,7 +109,7 @@ class Plan:
     jobs: int = 1
     method_only: bool = False  # a --jobs worker: train and test its one method, no report
     maze: bool = True  # a --jobs worker of an ablation skips the maze test
-    controller_camera: str = "128x160"  # MPC-CBF's camera (it sights the goal marker), HxW
+    controller_camera: str = PAPER_CAMERA  # MPC-CBF's camera (it sights the goal marker), HxW
 
     @property
     def learners(self) -> tuple[str, ...]:
@@ -142,9 +142,9 @@ def parse(argv=None) -> Plan:
                          "no more than its --total-steps, and several --jobs share the memory)")
     ap.add_argument("--jobs", type=int, default=1,
                     help="methods trained and tested at once, one process each (default 1)")
-    ap.add_argument("--controller-camera", default="128x160", metavar="HxW",
+    ap.add_argument("--controller-camera", default=PAPER_CAMERA, metavar="HxW",
                     help="the camera MPC-CBF sights the goal marker with (default the paper's "
-                         "128x160; a smaller one makes its test practical on a CPU)")
+                         f"{PAPER_CAMERA}; a smaller one makes its test practical on a CPU)")
     ap.add_argument("--method-only", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--no-maze", dest="maze", action="store_false", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -169,13 +169,7 @@ def parse(argv=None) -> Plan:
         v = getattr(a, flag)
         if v is not None and v <= 0:
             refuse(flag, v, "a positive integer")
-    try:
-        height, width = (int(v) for v in a.controller_camera.lower().split("x"))
-    except ValueError:
-        height = width = 0
-    if height <= 0 or width <= 0:
-        refuse("controller_camera", a.controller_camera,
-               "HxW with positive integers, e.g. 128x160")
+    height, width = parse_camera("controller_camera", a.controller_camera)
     return Plan(a.scene, seeds, algos, ablations, pathlib.Path(a.out), a.smoke,
                 a.episodes or (2 if a.smoke else 100), a.maze_episodes or (2 if a.smoke else 20),
                 a.total_steps, a.time_limit_s, a.checkpoint_buffers, a.buffer_size, a.jobs,
@@ -279,8 +273,9 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
 
 def _same_camera(plan: Plan, rows: list[dict]) -> bool:
     """Whether a controller's stored test rows were taken with the plan's camera (rows from
-    before the rows named theirs were taken with the default, 128 x 160)."""
-    return bool(rows) and all(r.get("camera", "128x160") == plan.controller_camera for r in rows)
+    before the rows named theirs were taken with the default, 128 x 160); also a ct.json's."""
+    return bool(rows) and all(r.get("camera", PAPER_CAMERA) == plan.controller_camera
+                              for r in rows)
 
 
 def _final_step(run_dir: pathlib.Path):
@@ -321,7 +316,7 @@ def computing_time(plan: Plan, algo: str) -> float:
     camera = {"camera": plan.controller_camera} if algo in CONTROLLERS else {}
     if f.is_file():
         stored = json.loads(f.read_text())
-        if algo not in CONTROLLERS or stored.get("camera", "128x160") == plan.controller_camera:
+        if algo not in CONTROLLERS or _same_camera(plan, [stored]):
             return stored["ct_s"]
     f.parent.mkdir(parents=True, exist_ok=True)
     ct = _measure_ct(plan, algo)
@@ -356,7 +351,7 @@ def _measure_ct(plan: Plan, algo: str, deployed: bool | None = None) -> float:
         from eirm_jax import mpc_cbf
 
         controller = smoke_controller() if plan.smoke else mpc_cbf.MPCCBFConfig()
-        height, width = (int(v) for v in plan.controller_camera.split("x"))
+        height, width = parse_camera("controller_camera", plan.controller_camera)
         size = (dict(image_height=8, image_width=10) if plan.smoke
                 else dict(image_height=height, image_width=width))
         env = envs.make(plan.scene, render=controller.goal_sighting, **size)
@@ -705,7 +700,7 @@ def reproduce(plan: Plan, log=print) -> dict:
     previous = signal.signal(signal.SIGTERM, stop)
     summary: dict = {}
     try:
-        summary = _reproduce(plan, log, t0, sum(c["wall_s"] for c in _calls(plan)))
+        summary = _reproduce(plan, log, t0, _calls(plan))
         return summary
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -714,7 +709,8 @@ def reproduce(plan: Plan, log=print) -> dict:
                                 "report": bool(summary)}) + "\n")
 
 
-def _reproduce(plan: Plan, log, t0: float, earlier_s: float) -> dict:
+def _reproduce(plan: Plan, log, t0: float, earlier: list[dict]) -> dict:
+    """The reproduction itself; `earlier`: the ledger's rows of the calls before this one."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -745,9 +741,9 @@ def _reproduce(plan: Plan, log, t0: float, earlier_s: float) -> dict:
             "Mean (std over seeds); [paper] beside ours where the paper has the method. CT: "
             "seconds per 200-decision episode at batch 1 on this machine (no std: one "
             "measurement).\n\n")
-    if any(a in CONTROLLERS for a in plan.algos) and plan.controller_camera != "128x160":
+    if any(a in CONTROLLERS for a in plan.algos) and plan.controller_camera != PAPER_CAMERA:
         head += (f"MPC-CBF sighted the goal marker with a {plan.controller_camera} camera "
-                 "(--controller-camera), not the paper's 128x160.\n\n")
+                 f"(--controller-camera), not the paper's {PAPER_CAMERA}.\n\n")
     if records:  # the budget each learner reached (a --time-limit-s may stop one early)
         head += "Training, env steps per seed (the training chunks' time, every call): "
         head += ", ".join(
@@ -769,8 +765,8 @@ def _reproduce(plan: Plan, log, t0: float, earlier_s: float) -> dict:
                # trained, ct_devices where each CT was measured
                "device": _device(), "wall_s": time.perf_counter() - t0,
                # this call's and every earlier call's (DIR/calls.jsonl)
-               "wall_s_all_calls": earlier_s + time.perf_counter() - t0,
-               "calls": len(_calls(plan)) + 1,
+               "wall_s_all_calls": sum(c["wall_s"] for c in earlier) + time.perf_counter() - t0,
+               "calls": len(earlier) + 1,
                "ct_devices": _ct_devices(plan, ct),
                "runs": records, "table4": tables, "maze": maze_tables, "ct_s": ct,
                "ablation_reward_ratios": ratios}

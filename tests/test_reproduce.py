@@ -64,7 +64,6 @@ def test_reproduce_smoke_trains_resumes_tests_and_reuses(tmp_path):
     assert summary["wall_s_all_calls"] >= summary["wall_s"] + calls[0]["wall_s"]
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert summary["runs"]["eirm"]["train_chunks_s"] == sum(r["wall_s"] for r in metrics)
-    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert sorted({r["step"] for r in metrics}) == list(range(steps // 3, steps + 1, steps // 3))
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # the finished run was reused
     assert main(args[:-1] + [str(out), "--algos", "moon"]) == 2
