@@ -11,7 +11,8 @@ DIR/runs/<scene>_<algo>/. Resumable: a finished run (DIR/runs/.../reproduced.jso
 interrupted one (checkpoints, no marker) continues from its last checkpoint, and test rows
 already written for a run's final step are reused. Tests: the run's own final evaluation is the
 Table IV protocol (100 episodes at level 0/1/2, the episode keys of `python -m eirm_jax.evaluate`);
-the maze zero-shot test is `run_evaluation(--scenes maze, 20 episodes)`; MPC-CBF is tested by
+the maze zero-shot test is `run_evaluation(--scenes maze, 20 episodes)` (--maze-scene picks
+another held-out scene, e.g. maze_forward); MPC-CBF is tested by
 `python -m eirm_jax.evaluate --controller mpc_cbf`'s code on the same levels. CT (computing time
 per 200-decision episode) is 200 x the batch-1 latency of the deployed act function, measured here.
 
@@ -110,6 +111,12 @@ class Plan:
     method_only: bool = False  # a --jobs worker: train and test its one method, no report
     maze: bool = True  # a --jobs worker of an ablation skips the maze test
     controller_camera: str = PAPER_CAMERA  # MPC-CBF's camera (it sights the goal marker), HxW
+    maze_scene: str = "maze"  # the held-out scene of the zero-shot test
+
+    @property
+    def maze_file(self) -> str:
+        """A run's zero-shot rows: maze.jsonl for the default held-out scene, <scene>.jsonl else."""
+        return f"{self.maze_scene}.jsonl"
 
     @property
     def learners(self) -> tuple[str, ...]:
@@ -145,6 +152,9 @@ def parse(argv=None) -> Plan:
     ap.add_argument("--controller-camera", default=PAPER_CAMERA, metavar="HxW",
                     help="the camera MPC-CBF sights the goal marker with (default the paper's "
                          f"{PAPER_CAMERA}; a smaller one makes its test practical on a CPU)")
+    ap.add_argument("--maze-scene", default="maze",
+                    help="the held-out scene of the zero-shot test (default maze; maze_forward "
+                         "is the variant calibrated to the paper's difficulty, BENCHMARKS.md)")
     ap.add_argument("--method-only", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--no-maze", dest="maze", action="store_false", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -169,11 +179,14 @@ def parse(argv=None) -> Plan:
         v = getattr(a, flag)
         if v is not None and v <= 0:
             refuse(flag, v, "a positive integer")
+    held_out = [n for n in envs.registered() if not envs.scene_spec(n).training]
+    if a.maze_scene not in held_out:
+        refuse("maze-scene", a.maze_scene, "a held-out scene: " + ", ".join(held_out))
     height, width = parse_camera("controller_camera", a.controller_camera)
     return Plan(a.scene, seeds, algos, ablations, pathlib.Path(a.out), a.smoke,
                 a.episodes or (2 if a.smoke else 100), a.maze_episodes or (2 if a.smoke else 20),
                 a.total_steps, a.time_limit_s, a.checkpoint_buffers, a.buffer_size, a.jobs,
-                a.method_only, a.maze, f"{height}x{width}")
+                a.method_only, a.maze, f"{height}x{width}", a.maze_scene)
 
 
 # ----------------------------------------------------------------------------- stages
@@ -249,24 +262,24 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
     from eirm_jax.evaluate import EvalConfig, run_evaluation
 
     d = plan.out / "runs" / f"{plan.scene}_{algo}"
-    out = d / "maze.jsonl"
+    out = d / plan.maze_file
     if out.is_file():
         rows = read_rows(out, last_step=False)
-        if (_same_camera(plan, rows) if algo in CONTROLLERS
+        if all(r.get("scene", "maze") == plan.maze_scene for r in rows) and (_same_camera(plan, rows) if algo in CONTROLLERS
                 else {r["step"] for r in rows} == {_final_step(d)}):
             return rows  # rows of the run as it stands (a resumed run is tested again)
     if algo in CONTROLLERS:  # run_evaluation writes `out` atomically
-        rows = run_evaluation(EvalConfig(controller=algo, scenes="maze", noise=",".join(LEVELS),
+        rows = run_evaluation(EvalConfig(controller=algo, scenes=plan.maze_scene, noise=",".join(LEVELS),
                                          episodes=plan.maze_episodes,
                                          seeds=",".join(map(str, plan.seeds)), out=str(out),
                                          camera=plan.controller_camera),
                               log=lambda m: None,
                               controller_config=smoke_controller() if plan.smoke else None)
     else:
-        rows = run_evaluation(EvalConfig(run=str(d), scenes="maze", noise=",".join(LEVELS),
+        rows = run_evaluation(EvalConfig(run=str(d), scenes=plan.maze_scene, noise=",".join(LEVELS),
                                          episodes=plan.maze_episodes, out=str(out)),
                               log=lambda m: None)
-    log(f"{algo}: maze zero-shot SR " + " / ".join(
+    log(f"{algo}: {plan.maze_scene} zero-shot SR " + " / ".join(
         f"{np.mean([r['success_rate'] for r in rows if r['noise'] == lvl]):.2f}" for lvl in LEVELS))
     return rows
 
@@ -481,7 +494,7 @@ def fig7(plan: Plan, maze: dict[str, list[dict]], path: pathlib.Path) -> None:
     for ax, title in zip(axes, ("success rate", "collision rate")):
         ax.set_xticks(np.arange(3) + 0.4 - width / 2, LEVELS)
         ax.set_ylim(0, 1)
-        ax.set_title(f"maze zero-shot ({plan.scene}-trained): {title}", fontsize=10)
+        ax.set_title(f"{plan.maze_scene} zero-shot ({plan.scene}-trained): {title}", fontsize=10)
         ax.legend(fontsize=7)
     fig.suptitle("Fig. 7 analogue", fontsize=10)
     fig.tight_layout()
@@ -514,7 +527,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         d = plan.out / "runs" / f"{plan.scene}_{algo}"
         config = TrainConfig.from_dict(load_config_json(d / "config.json"))
         # the episodes, kept: a reused reproduction replots them (named by the run's step)
-        cache = d / f"maze_traces_{_final_step(d)}.npz"
+        cache = d / f"{plan.maze_scene}_traces_{_final_step(d)}.npz"
         if not cache.is_file():
             trainer, (init, _, keys, _) = programs(config, 1)
             ck = Checkpointer(d / "checkpoints")
@@ -526,7 +539,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
             params = jax.tree.map(pick, state.params)
             mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
             # the maze zero-shot test's own program (kept on the trainer): no new compilation
-            evaluate = make_evaluator(trainer, plan.maze_episodes, "maze")[0]
+            evaluate = make_evaluator(trainer, plan.maze_episodes, plan.maze_scene)[0]
             saved = {}
             for lvl in LEVELS:
                 totals, tr = evaluate(params, mp, jax.random.PRNGKey(20_000),
@@ -534,11 +547,11 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
                 saved.update({f"{lvl}/alive": tr["alive"], f"{lvl}/goal": totals["goal"],
                               f"{lvl}/true": tr["true_position"],
                               f"{lvl}/noisy": tr["noisy_position"]})
-            tmp = d / "maze_traces.partial.npz"  # np.savez keeps a name ending in .npz
+            tmp = d / f"{plan.maze_scene}_traces.partial.npz"  # np.savez keeps a name ending in .npz
             np.savez(tmp, **{k: np.asarray(v) for k, v in saved.items()})
             tmp.replace(cache)
         saved = np.load(cache)
-        env = envs.make("maze", image_height=8, image_width=10, render=False)
+        env = envs.make(plan.maze_scene, image_height=8, image_width=10, render=False)
         k_reset = jax.random.split(jax.random.PRNGKey(20_000))[0]  # the evaluator's episode 0
         reset = jax.jit(env.reset)  # one compilation for the three levels (the regime is data)
         for ax, lvl in zip(axes, LEVELS):
@@ -555,7 +568,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
                 ax.plot(true_xy[m, i, 0], true_xy[m, i, 1], color="k", lw=1.4)
                 ax.plot(noisy[m, i, 0], noisy[m, i, 1], color="tab:purple", lw=0.8, ls="--")
                 ax.plot(*goals[i], marker="*", color="red", ms=9)
-            ax.set_title(f"{algo} in the maze, {lvl}: true (black) and received (purple)",
+            ax.set_title(f"{algo} in {plan.maze_scene}, {lvl}: true (black) and received (purple)",
                          fontsize=8)
             if ax.get_legend() is not None:
                 ax.get_legend().remove()
@@ -613,7 +626,7 @@ def worker_command(plan: Plan, algo: str) -> list[str]:
     cmd = [sys.executable, "-m", "experiments.reproduce", "--method-only", "--scene", plan.scene,
            "--seeds", ",".join(map(str, plan.seeds)), "--algos", algo, "--out", str(plan.out),
            "--episodes", str(plan.episodes), "--maze-episodes", str(plan.maze_episodes),
-           "--controller-camera", plan.controller_camera]
+           "--controller-camera", plan.controller_camera, "--maze-scene", plan.maze_scene]
     for flag, value in (("--total-steps", plan.total_steps), ("--time-limit-s", plan.time_limit_s),
                         ("--buffer-size", plan.buffer_size)):
         if value is not None:
@@ -660,7 +673,7 @@ def _done(plan: Plan, algo: str) -> bool:
     """Whether a method's worker has nothing left to do (trained or tested, maze tested)."""
     d = plan.out / "runs" / f"{plan.scene}_{algo}"
     first = d / ("eval.jsonl" if algo in CONTROLLERS else "reproduced.json")
-    return first.is_file() and (algo not in plan.algos or (d / "maze.jsonl").is_file())
+    return first.is_file() and (algo not in plan.algos or (d / plan.maze_file).is_file())
 
 
 def method_stage(plan: Plan, log) -> None:
@@ -751,7 +764,8 @@ def _reproduce(plan: Plan, log, t0: float, earlier: list[dict]) -> dict:
             for a, r in records.items() if r.get("final_step") is not None) + ".\n\n"
     maze_tables = {a: summarize(rows, METRICS[:4]) for a, rows in maze.items()}
     text = (head + markdown(tables, METRICS, paper)
-            + f"\n## Maze zero-shot ({plan.maze_episodes} episodes per level and seed)\n\n"
+            + f"\n## Maze zero-shot: {plan.maze_scene} ({plan.maze_episodes} episodes per level "
+            "and seed)\n\n"
             + markdown(maze_tables, METRICS[:4]))
     write_text_atomic(plan.out / "table4.md", text)
     fig5(plan, plan.out / "fig5_training.png")
@@ -761,6 +775,7 @@ def _reproduce(plan: Plan, log, t0: float, earlier: list[dict]) -> dict:
     ratios = fig9(plan, plan.out / "fig9_ablation.png") if plan.ablations else None
     summary = {"scene": plan.scene, "seeds": list(plan.seeds), "algos": list(plan.algos),
                "ablations": list(plan.ablations), "smoke": plan.smoke, "jobs": plan.jobs,
+               "maze_scene": plan.maze_scene,
                # the machine that assembled this report; each run's record says where it
                # trained, ct_devices where each CT was measured
                "device": _device(), "wall_s": time.perf_counter() - t0,

@@ -94,8 +94,13 @@ def test_jobs_workers_round_trip_run_at_most_n_at_once_and_name_failures(tmp_pat
 
     plan = parse(["--smoke", "--seeds", "0,2", "--algos", "sac,mpc_cbf", "--ablations",
                   "eirm_wo_nu", "--jobs", "2", "--total-steps", "90", "--buffer-size", "300",
-                  "--no-checkpoint-buffers", "--out", str(tmp_path)])
+                  "--no-checkpoint-buffers", "--maze-scene", "maze_forward", "--out",
+                  str(tmp_path)])
     assert run_config(plan, "sac").buffer_size == 300
+    assert (plan.maze_scene, plan.maze_file) == ("maze_forward", "maze_forward.jsonl")
+    assert parse(["--smoke"]).maze_file == "maze.jsonl"  # the default's file, as before
+    # only a held-out scene can be the zero-shot test's
+    assert main(["--smoke", "--maze-scene", "office", "--out", str(tmp_path)]) == 2
     # a worker's command line is the plan of its one method, nothing dropped
     for algo, maze in (("sac", True), ("eirm_wo_nu", False)):
         cmd = rp.worker_command(plan, algo)
