@@ -265,11 +265,13 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
     out = d / plan.maze_file
     if out.is_file():
         rows = read_rows(out, last_step=False)
-        if all(r.get("scene", "maze") == plan.maze_scene for r in rows) and (_same_camera(plan, rows) if algo in CONTROLLERS
-                else {r["step"] for r in rows} == {_final_step(d)}):
+        same_scene = all(r.get("scene", "maze") == plan.maze_scene for r in rows)
+        if same_scene and (_same_camera(plan, rows) if algo in CONTROLLERS
+                           else {r["step"] for r in rows} == {_final_step(d)}):
             return rows  # rows of the run as it stands (a resumed run is tested again)
     if algo in CONTROLLERS:  # run_evaluation writes `out` atomically
-        rows = run_evaluation(EvalConfig(controller=algo, scenes=plan.maze_scene, noise=",".join(LEVELS),
+        rows = run_evaluation(EvalConfig(controller=algo, scenes=plan.maze_scene,
+                                         noise=",".join(LEVELS),
                                          episodes=plan.maze_episodes,
                                          seeds=",".join(map(str, plan.seeds)), out=str(out),
                                          camera=plan.controller_camera),
@@ -547,7 +549,8 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
                 saved.update({f"{lvl}/alive": tr["alive"], f"{lvl}/goal": totals["goal"],
                               f"{lvl}/true": tr["true_position"],
                               f"{lvl}/noisy": tr["noisy_position"]})
-            tmp = d / f"{plan.maze_scene}_traces.partial.npz"  # np.savez keeps a name ending in .npz
+            # np.savez keeps a name ending in .npz
+            tmp = d / f"{plan.maze_scene}_traces.partial.npz"
             np.savez(tmp, **{k: np.asarray(v) for k, v in saved.items()})
             tmp.replace(cache)
         saved = np.load(cache)
