@@ -470,11 +470,11 @@ def fig6(plan: Plan, path: pathlib.Path) -> None:
             lo, hi = cfg["inject_window"]
             ax.axvspan(lo * cfg["total_steps"], hi * cfg["total_steps"], color="orange",
                        alpha=0.15, label=f"{cfg['inject']} noise injected")
+        ax.legend(fontsize=7)
     else:
         ax.text(0.5, 0.5, "no model-based method trained", ha="center", transform=ax.transAxes)
     ax.set_xlabel("env steps")
     ax.set_ylabel("m")
-    ax.legend(fontsize=7)
     ax.set_title("Fig. 6 analogue: protection level against alert limit", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
