@@ -25,18 +25,27 @@ from eirm_jax.config import TrainConfig, resolve  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
-def update_flops(trainer) -> float:
+def _flops(cost):
+    """The "flops" entry of a cost analysis (a dict, a list of one, or None), or None."""
+    cost = cost[0] if isinstance(cost, (list, tuple)) and cost else cost
+    value = cost.get("flops") if isinstance(cost, dict) else None
+    return float(value) if value is not None and value >= 0 else None
+
+
+def update_flops(trainer):
     """Arithmetic of one actor-critic update (`Trainer._update`: batch sampling, augmentation,
     target, critic and encoder gradients, actor, temperature, EMA), in floating-point operations:
-    XLA's cost analysis of the lowered program, every op counted once (no execution; the same on
-    any backend)."""
+    XLA's cost analysis of the lowered program, every op counted once (no execution), or, where
+    the lowered program has none (jax 0.11's CUDA backend answers None, session 14), of the
+    compiled one; None where neither has a count (the row then goes without it)."""
     import jax.numpy as jnp
 
     state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
-    cost = jax.jit(trainer._update).lower(state, jax.ShapeDtypeStruct((2,), jnp.uint32)
-                                          ).cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    return float(cost["flops"])
+    lowered = jax.jit(trainer._update).lower(state, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    flops = _flops(lowered.cost_analysis())
+    if flops is None:
+        flops = _flops(lowered.compile().cost_analysis())
+    return flops
 
 
 def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None,
@@ -87,9 +96,10 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
                device=jax.devices()[0].device_kind)
     # what the learner's rate means in arithmetic: FLOPs per update x updates/s, all seeds
     flops = update_flops(trainer)
-    row["update_gflop"] = flops / 1e9
-    row["gflop_per_gradient_sample"] = flops / 1e9 / cfg.batch_size
-    row["learner_tflop_per_s"] = flops * row["updates_per_s"] * seeds / 1e12
+    known = flops is not None
+    row["update_gflop"] = flops / 1e9 if known else None
+    row["gflop_per_gradient_sample"] = flops / 1e9 / cfg.batch_size if known else None
+    row["learner_tflop_per_s"] = flops * row["updates_per_s"] * seeds / 1e12 if known else None
     # acting latency at batch 1: encoder, policy, monitor, shield (as deployed)
     one = (lambda x: x[0, :1]) if seeds > 1 else (lambda x: x[:1])  # noqa: E731
     first = (lambda x: x[0]) if seeds > 1 else (lambda x: x)  # noqa: E731
@@ -203,12 +213,13 @@ def main(argv=None):
           "| updates/s | gradient samples/s | learner TFLOP/s | compile (s) | act latency |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        tflops = "-" if r["learner_tflop_per_s"] is None else f"{r['learner_tflop_per_s']:.1f}"
         print(f"| {r['algo']} | {r['num_envs']} | {r['height']}x{r['width']} | "
               f"{r['encoder_dtype']} | {'yes' if r['flat_optimizer'] else 'no'} | "
               f"{r['seeds']} | {r['batch_size']} | "
               f"{r['updates_per_iteration']} | "
               f"{r['env_steps_per_s']:,.0f} | {r['updates_per_s']:,.0f} | "
-              f"{r['gradient_samples_per_s']:,.0f} | {r['learner_tflop_per_s']:.1f} | "
+              f"{r['gradient_samples_per_s']:,.0f} | {tflops} | "
               f"{r['compile_chunk_s']:.0f} | {r['act_latency_ms']:.2f} ms |")
     print(f"device: {rows[0]['device']}")
     from experiments.profiling import print_profile

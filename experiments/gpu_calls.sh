@@ -217,7 +217,9 @@ learner)
   # preset's encoder), batch 256 with 1 and 3 seeds vmapped (profiled), batch 1,024 with one;
   # between them batch 256 of the code before the fused critic ensemble, when carried as .old/
   # (`git archive 5679e81 eirm_jax envs xml experiments/bench_train.py experiments/profiling.py
-  # | tar -x -C .old`); then the deployed step
+  # | tar -x -C .old`, then give .old/experiments/bench_train.py today's `_flops` and
+  # `update_flops`: its FLOP count crashed on jax 0.11's CUDA backend, session 14); then the
+  # deployed step
   train_rows() {  # $1 its time box (s), $2 the script, $3 batch sizes, $4 seeds, $5 the JSON, $6.. more
     local box=$1 script=$2 batch=$3 seeds=$4 json=$5; shift 5
     timeout "$box" python "$script" --algos eirm --num-envs 64 --iterations 2 --chunks 2 \

@@ -71,3 +71,15 @@ def test_fusion_sources_and_kernel_names(tmp_path):
     assert kernel_sources("loop_multiply_fusion_7", sources) == []
     old = fusion_sources(str(tmp_path), module="jit_run")
     assert kernel_sources("input_reduce_fusion_1", old) == ["raycast.py:404 (1)"]
+
+
+def test_bench_train_reads_every_cost_analysis_form_and_none():
+    """XLA's cost analysis comes as a dict, a list of one dict, or None (jax 0.11 on CUDA for a
+    lowered program, session 14): the benchmark's FLOP count reads each, and None (or a negative
+    count, XLA's "unknown") gives None, never an exception that loses the measured row."""
+    from experiments.bench_train import _flops
+
+    assert _flops({"flops": 12.0, "bytes accessed": 3.0}) == 12.0
+    assert _flops([{"flops": 5}]) == 5.0
+    for unknown in (None, [], {}, {"flops": -1.0}, [None]):
+        assert _flops(unknown) is None, unknown
