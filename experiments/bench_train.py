@@ -50,7 +50,10 @@ def update_flops(trainer):
 
 def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None,
           encoder_dtype="float32", batch_size=None, seeds=1, n_step=3, profile_dir=None,
-          flat_optimizer=False):
+          flat_optimizer=False, save=None):
+    """One configuration's row. `save(row)`, if given, is called with the timed row before its
+    FLOP count, which may compile the update once more (the CUDA fallback of `update_flops`), so
+    that a time box ending there keeps the timings."""
     cfg, _ = resolve(TrainConfig(
         scene=scene, algo=algo, noise="normal", num_envs=num_envs, image_height=height,
         image_width=width, iterations_per_chunk=iterations,
@@ -95,6 +98,9 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
                devices=devices or 1, encoder_dtype=encoder_dtype, flat_optimizer=flat_optimizer,
                device=jax.devices()[0].device_kind)
     # what the learner's rate means in arithmetic: FLOPs per update x updates/s, all seeds
+    if save is not None:
+        save(dict(row, update_gflop=None, gflop_per_gradient_sample=None,
+                  learner_tflop_per_s=None))
     flops = update_flops(trainer)
     known = flops is not None
     row["update_gflop"] = flops / 1e9 if known else None
@@ -194,6 +200,12 @@ def main(argv=None):
                 json.dump(row, f, indent=1)
         return
     rows = []
+
+    def save(row):  # the finished rows and this one, rewritten whole
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(rows + [row], f, indent=1)
+
     for algo in args.algos.split(","):
         for n in [int(x) for x in args.num_envs.split(",")]:
             for dtype in args.encoder_dtype.split(","):
@@ -203,12 +215,10 @@ def main(argv=None):
                             row = bench(algo, n, args.iterations, args.chunks, args.height,
                                         args.width, args.scene, utd, args.devices, dtype, batch,
                                         seeds, profile_dir=args.profile,
-                                        flat_optimizer=args.flat_optimizer)
+                                        flat_optimizer=args.flat_optimizer, save=save)
+                            save(row)
                             rows.append(row)
                             print(json.dumps(row), flush=True)
-                            if args.json:
-                                with open(args.json, "w") as f:
-                                    json.dump(rows, f, indent=1)
     print("\n| algo | envs | HxW | encoder | flat opt | seeds | batch | updates/iter | env steps/s "
           "| updates/s | gradient samples/s | learner TFLOP/s | compile (s) | act latency |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
