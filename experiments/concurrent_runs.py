@@ -83,6 +83,9 @@ def main(argv=None) -> int:
                     help="episodes in each GIF (session 7: one at stride 4 took about a minute "
                          "on an H100)")
     ap.add_argument("--video-stride", type=int, default=4, help="every k-th step is a frame")
+    ap.add_argument("--video-scene", default=None,
+                    help="the scene the GIF's episodes are played in (default: the run's first "
+                         "training scene; a held-out maze films the zero-shot test)")
     ap.add_argument("--video-deadline-s", type=float, default=None,
                     help="when the video jobs are stopped (default: maze deadline + 60)")
     args = ap.parse_args(argv)
@@ -112,7 +115,8 @@ def main(argv=None) -> int:
                          "--video-episodes", str(args.video_episodes),
                          "--video-stride", str(args.video_stride),
                          "--video", str(video_dir / f"{name}.gif"),
-                         "--out", str(out / name / "video_test.jsonl")]
+                         "--out", str(out / name / "video_test.jsonl"),
+                         *(["--scenes", args.video_scene] if args.video_scene else [])]
                   for name, code in codes.items() if code == 0}
         launch(videos, out, target, env, args.video_deadline_s
                or (args.maze_deadline_s or args.deadline_s + 30) + 60, "_video")

@@ -54,4 +54,10 @@ def test_the_stages_command_lines(tmp_path, monkeypatch):
     assert "maze,maze_forward" in maze["eirm"]
     v = video["eirm"]
     assert v[v.index("--video-episodes") + 1] == "1" and v[v.index("--video-stride") + 1] == "4"
-    assert v[v.index("--episodes") + 1] == "2"
+    assert v[v.index("--episodes") + 1] == "2" and "--scenes" not in v  # the run's own scene
+    calls.clear()
+    cr.main(["--out", str(tmp_path / "runs"), "--deadline-s", "100", "--video",
+             str(tmp_path / "gif"), "--video-scene", "maze_forward", "--common", "--scene office",
+             "--job", "eirm::--algo eirm"])
+    v = calls[-1][1]["eirm"]
+    assert calls[-1][0] == "_video" and v[v.index("--scenes") + 1] == "maze_forward"
