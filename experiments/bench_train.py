@@ -35,16 +35,27 @@ def _flops(cost):
 def update_flops(trainer):
     """Arithmetic of one actor-critic update (`Trainer._update`: batch sampling, augmentation,
     target, critic and encoder gradients, actor, temperature, EMA), in floating-point operations:
-    XLA's cost analysis of the lowered program, every op counted once (no execution), or, where
-    the lowered program has none (jax 0.11's CUDA backend answers None, session 14), of the
-    compiled one; None where neither has a count (the row then goes without it)."""
+    XLA's cost analysis of the lowered program, every op counted once (no execution; the count
+    is the program's, whatever the backend). jax 0.11's CUDA backend answers None for a lowered
+    program (session 14), so there the program is lowered for the host's CPU backend instead.
+    Not the compiled program's analysis: on the H100 it left out the cuDNN convolutions (9.6
+    GFLOP an update against the lowered count's ~340, and 4.2 for the same update with 3 seeds
+    vmapped). None where no count can be had (the row then goes without it)."""
     import jax.numpy as jnp
 
-    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
-    lowered = jax.jit(trainer._update).lower(state, jax.ShapeDtypeStruct((2,), jnp.uint32))
-    flops = _flops(lowered.cost_analysis())
-    if flops is None:
-        flops = _flops(lowered.compile().cost_analysis())
+    def count():
+        state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+        key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+        return _flops(jax.jit(trainer._update).lower(state, key).cost_analysis())
+
+    flops = count()
+    if flops is None and jax.default_backend() != "cpu":
+        try:
+            cpu = jax.devices("cpu")[0]
+        except RuntimeError:  # no CPU backend in this process (JAX_PLATFORMS=cuda)
+            return None
+        with jax.default_device(cpu):
+            flops = count()
     return flops
 
 
@@ -52,7 +63,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
           encoder_dtype="float32", batch_size=None, seeds=1, n_step=3, profile_dir=None,
           flat_optimizer=False, save=None):
     """One configuration's row. `save(row)`, if given, is called with the timed row before its
-    FLOP count, which may compile the update once more (the CUDA fallback of `update_flops`), so
+    FLOP count (`update_flops` traces and lowers the update once more, up to twice on a GPU), so
     that a time box ending there keeps the timings."""
     cfg, _ = resolve(TrainConfig(
         scene=scene, algo=algo, noise="normal", num_envs=num_envs, image_height=height,
