@@ -322,9 +322,12 @@ def controller_test(plan: Plan, algo: str, log) -> list[dict]:
 def computing_time(plan: Plan, algo: str) -> float:
     """CT: seconds per 200-decision episode at batch 1 (median of 50 jitted calls x 200),
     measured once per method and kept in its run directory (ct.json). A learned agent's step is
-    the one its machine deploys best: `eirm_jax.deploy.DeployedPolicy` (raveled parameters,
-    compiled ahead of time) on an accelerator, a jitted `Trainer.act` on a CPU, where the
-    raveled one is slower (BENCHMARKS.md, issue 12)."""
+    the one its machine deploys best: on a CPU a jitted `Trainer.act` (the raveled
+    `eirm_jax.deploy.DeployedPolicy` is slower there: its unravel copies the parameters); on an
+    accelerator the faster of the two, both timed (the raveled step won on an H200, 0.34 against
+    0.47 ms, and lost on an H100, 0.67 against 0.39 ms in session 14; BENCHMARKS.md)."""
+    import jax
+
     from eirm_jax.checkpoint import write_text_atomic
 
     f = plan.out / "runs" / f"{plan.scene}_{algo}" / "ct.json"
@@ -335,6 +338,8 @@ def computing_time(plan: Plan, algo: str) -> float:
             return stored["ct_s"]
     f.parent.mkdir(parents=True, exist_ok=True)
     ct = _measure_ct(plan, algo)
+    if algo not in CONTROLLERS and jax.default_backend() != "cpu":
+        ct = min(ct, _measure_ct(plan, algo, deployed=False))
     write_text_atomic(f, json.dumps({"ct_s": ct, "device": _device(), **camera}))
     return ct
 
