@@ -54,8 +54,13 @@ def update_flops(trainer):
             cpu = jax.devices("cpu")[0]
         except RuntimeError:  # no CPU backend in this process (JAX_PLATFORMS=cuda)
             return None
-        with jax.default_device(cpu):
-            flops = count()
+        try:  # not run on a GPU yet: a failure costs the count, never the timed row
+            with jax.default_device(cpu):
+                flops = count()
+        except Exception as e:  # noqa: BLE001
+            print(f"update_flops: no FLOP count from the CPU lowering ({type(e).__name__}: "
+                  f"{e}); the row goes without it", file=sys.stderr)
+            return None
     return flops
 
 
