@@ -43,9 +43,10 @@ def update_flops(trainer):
     vmapped). None where no count can be had (the row then goes without it)."""
     import jax.numpy as jnp
 
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+
     def count():
-        state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
-        key = jax.ShapeDtypeStruct((2,), jnp.uint32)
         return _flops(jax.jit(trainer._update).lower(state, key).cost_analysis())
 
     flops = count()

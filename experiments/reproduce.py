@@ -115,7 +115,7 @@ class Plan:
 
     @property
     def maze_file(self) -> str:
-        """A run's zero-shot rows: maze.jsonl for the default held-out scene, <scene>.jsonl else."""
+        """A run's zero-shot rows, <maze_scene>.jsonl (maze.jsonl for the default, as before)."""
         return f"{self.maze_scene}.jsonl"
 
     @property
@@ -265,9 +265,8 @@ def maze_test(plan: Plan, algo: str, log) -> list[dict]:
     out = d / plan.maze_file
     if out.is_file():
         rows = read_rows(out, last_step=False)
-        same_scene = all(r.get("scene", "maze") == plan.maze_scene for r in rows)
-        if same_scene and (_same_camera(plan, rows) if algo in CONTROLLERS
-                           else {r["step"] for r in rows} == {_final_step(d)}):
+        if (_same_camera(plan, rows) if algo in CONTROLLERS
+                else {r["step"] for r in rows} == {_final_step(d)}):
             return rows  # rows of the run as it stands (a resumed run is tested again)
     if algo in CONTROLLERS:  # run_evaluation writes `out` atomically
         rows = run_evaluation(EvalConfig(controller=algo, scenes=plan.maze_scene,
@@ -337,9 +336,10 @@ def computing_time(plan: Plan, algo: str) -> float:
         if algo not in CONTROLLERS or _same_camera(plan, [stored]):
             return stored["ct_s"]
     f.parent.mkdir(parents=True, exist_ok=True)
-    ct = _measure_ct(plan, algo)
-    if algo not in CONTROLLERS and jax.default_backend() != "cpu":
-        ct = min(ct, _measure_ct(plan, algo, deployed=False))
+    if algo in CONTROLLERS or jax.default_backend() == "cpu":
+        ct = _measure_ct(plan, algo)
+    else:
+        ct = min(_measure_ct(plan, algo, deployed=True), _measure_ct(plan, algo, deployed=False))
     write_text_atomic(f, json.dumps({"ct_s": ct, "device": _device(), **camera}))
     return ct
 
