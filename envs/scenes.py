@@ -7,6 +7,11 @@ from envs.scene import MoverSpec, SceneSpec
 
 WALL_THICKNESS = 0.1
 
+# office_partitioned (session 15): the office plus a partition wall (x0, x1, y) along the middle
+# of its central aisle, 4.4 m long, so that a goal across the aisle hides behind a wall that the
+# robot must drive round, as it must in the maze; the office's own furniture is unchanged.
+OFFICE_PARTITION = (-2.2, 2.2, 0.0)
+
 # Canteen pedestrian lanes (xmin, xmax, ymin, ymax) and walking axis.
 CANTEEN_LANES = (
     ((-5.4, 4.4, -0.9, 0.9), "x"),    # central aisle
@@ -87,6 +92,13 @@ OFFICE = SceneSpec(
     description="static office (Fig. 3a): 12 desks, 12 chairs, cabinets, plants, a partition",
 )
 
+OFFICE_PARTITIONED = SceneSpec(
+    name="office_partitioned",
+    xml="office_partitioned.xml",
+    description="static office, variant: the office with a 4.4 m partition wall across its "
+                "central aisle",
+)
+
 CANTEEN = SceneSpec(
     name="canteen",
     xml="canteen.xml",
@@ -115,4 +127,4 @@ MAZE = _maze("maze", "unseen maze (Fig. 3c): corridors 0.8-1.5 m, six turns, 3 m
 MAZE_FORWARD = _maze("maze_forward", "unseen maze, variant: corridors 0.8-1.5 m, four turns "
                      "toward the goal, blind corners, 3 moving obstacles", MAZE_FORWARD_ROUTE)
 
-BUILTIN_SCENES = (OFFICE, CANTEEN, MAZE, MAZE_FORWARD)
+BUILTIN_SCENES = (OFFICE, OFFICE_PARTITIONED, CANTEEN, MAZE, MAZE_FORWARD)

@@ -102,12 +102,14 @@ multiscene)
   # the zero-shot test in both mazes (maze_forward: session 6's variant, nearer the paper's)
   # TRAIN_S (default 370) of training, then the office/canteen test, the mazes and a GIF, all
   # inside one call's 600 s. The GIF films VIDEO_SCENE (default maze_forward: session 14's
-  # agent hit a maze wall within 30-45 steps, and the film shows how; its office GIF is in docs/)
+  # agent hit a maze wall within 30-45 steps, and the film shows how; its office GIF is in docs/).
+  # TRAIN_SCENES (default office,canteen) picks the training scenes, e.g.
+  # office_partitioned,canteen: the office with a wall across its central aisle (session 15)
   T=${TRAIN_S:-370}
   train_eirm "--deadline-s $((T + 110)) --maze-deadline-s $((T + 165)) --video-deadline-s $((T + 215))
               --maze-episodes 20 --maze-scenes maze,maze_forward
               --video-scene ${VIDEO_SCENE:-maze_forward}" \
-    "--scene office,canteen --eval-episodes 50 --time-limit-s $T"
+    "--scene ${TRAIN_SCENES:-office,canteen} --eval-episodes 50 --time-limit-s $T"
   ;;
 mbpo)
   # mbpo at MBPO's mix (half of each batch synthetic) and at the mix the CPU preset measured

@@ -1,5 +1,5 @@
-"""Writes the scene MJCF files in this folder (office.xml, canteen.xml, maze.xml,
-maze_forward.xml).
+"""Writes the scene MJCF files in this folder (office.xml, office_partitioned.xml, canteen.xml,
+maze.xml, maze_forward.xml).
 
 The scenes are furnished rooms made of many boxes; writing them by hand invites typos, so this
 script lays them out and the XML it writes is committed. `tests/test_scenes_xml.py` checks that
@@ -28,7 +28,7 @@ sys.path.insert(0, str(HERE.parent))
 
 from envs.scenes import (  # noqa: E402  (layout numbers shared with the scene descriptions)
     CANTEEN_LANES, MAZE_BRANCHES, MAZE_COLUMNS, MAZE_FORWARD_BRANCHES, MAZE_FORWARD_ROUTE,
-    MAZE_ROUTE, MAZE_ROWS, WALL_THICKNESS, maze_grid_lines, maze_mover_lanes,
+    MAZE_ROUTE, MAZE_ROWS, OFFICE_PARTITION, WALL_THICKNESS, maze_grid_lines, maze_mover_lanes,
 )
 
 WALL_HEIGHT = 2.0
@@ -178,9 +178,10 @@ def desk_cluster(w: SceneWriter, cx: float, cy: float) -> None:
         w.box("chair_back", (cx, chair_y + side * 0.22, 0.75), (0.22, 0.025, 0.27), "chair_back")
 
 
-def office() -> SceneWriter:
-    """Static office, 10 x 8 m: six desk clusters (12 desks, 12 chairs), cabinets, plants."""
-    w = SceneWriter("office", 5.0, 4.0)
+def office(name: str = "office", partitioned: bool = False) -> SceneWriter:
+    """Static office, 10 x 8 m: six desk clusters (12 desks, 12 chairs), cabinets, plants.
+    `partitioned` adds OFFICE_PARTITION, a 1.5 m high partition wall along the central aisle."""
+    w = SceneWriter(name, 5.0, 4.0)
     w.outer_walls()
     for cx in (-2.8, 0.0, 2.8):
         for cy in (-2.0, 2.0):
@@ -191,7 +192,15 @@ def office() -> SceneWriter:
     for x, y in ((-4.55, 3.55), (4.55, -3.55)):
         w.pillar("plant", x, y, 0.2, 1.1, "plant")
     w.floor_box("partition", 0.0, -3.45, 0.05, 0.5, 1.5, "wall_alt")
+    if partitioned:
+        x0, x1, y = OFFICE_PARTITION
+        w.floor_box("partition", (x0 + x1) / 2, y, (x1 - x0) / 2, WALL_THICKNESS / 2, 1.5,
+                    "wall_alt")
     return w
+
+
+def office_partitioned() -> SceneWriter:
+    return office("office_partitioned", partitioned=True)
 
 
 def canteen() -> SceneWriter:
@@ -275,7 +284,7 @@ def maze_forward() -> SceneWriter:
     return maze("maze_forward", MAZE_FORWARD_ROUTE, MAZE_FORWARD_BRANCHES)
 
 
-SCENES = {"office": office, "canteen": canteen, "maze": maze, "maze_forward": maze_forward}
+SCENES = {"office": office, "office_partitioned": office_partitioned, "canteen": canteen, "maze": maze, "maze_forward": maze_forward}
 
 
 def main() -> None:
