@@ -13,6 +13,7 @@
 #     bash experiments/gpu_calls.sh scaling      # issue 12: env steps/s and frames/s against envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
 #     bash experiments/gpu_calls.sh fused        # issue 12: the fused Pallas camera, tested, timed
+#     bash experiments/gpu_calls.sh fused_rows   # issue 12: the fused camera's and env step's rows only
 #     bash experiments/gpu_calls.sh repro        # issue 11: the office reproduction, one call
 #     bash experiments/gpu_calls.sh repro_a      # issue 11: the office reproduction, part 1
 #     bash experiments/gpu_calls.sh repro_b      # issue 11: part 2 (carry .repro/), + a GIF
@@ -200,6 +201,23 @@ fused)
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
   } > "$OUT/log.txt" 2>&1
   ;;
+fused_rows)
+  # the fused camera's and the env step's rows only (`fused`'s first, third and fourth stages),
+  # for a call of under 5 minutes: frames/s of the fused and the reference camera, one process
+  # each, then env steps/s at 4,096 envs with each
+  render_row() {
+    echo "== bench_render 4096 $1"; timeout ${2:-60} python experiments/bench_render.py --scenes office \
+      --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $1 --json "$OUT/$1.json"
+  }
+  {
+    render_row camera_fused 90
+    render_row camera 60
+    echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 110 python \
+      experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
+      --cameras fused,reference --json "$OUT/bench_env_4096.json"
+  } > "$OUT/log.txt" 2>&1
+  ;;
 scaling)
   # issue 12 item 5: where each stage saturates, with the fused camera the env uses on a GPU:
   # frames/s of the camera alone and env steps/s (with the camera, and physics alone) against
@@ -256,7 +274,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused" >&2; exit 2
+  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
