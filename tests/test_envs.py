@@ -313,3 +313,37 @@ def test_scene_spec_defaults_follow_table_iii():
     assert SceneSpec(name="z", xml="z.xml", description="", alert_limit=0.2).alert_limit == 0.2
     with pytest.raises(ValueError, match="SceneSpec.alert_limit=-1 is invalid"):
         SceneSpec(name="w", xml="w.xml", description="", alert_limit=-1)
+
+
+def test_office_partitioned_puts_a_passable_wall_across_the_line_to_the_goal():
+    """What the variant is for: its partition stands across the straight start-goal line in
+    about a third of the episodes (start and goal drawn as the env draws them), the office alone
+    has no such wall there, and the way round each end of the wall is open to the robot."""
+    from envs.scene import SceneGeometry, load_model
+    from envs.scenes import OFFICE_PARTITION
+
+    x0, x1, y = OFFICE_PARTITION
+    rng = np.random.default_rng(0)
+
+    def blocked_fraction(name):
+        spec = envs.scene_spec(name)
+        geo = SceneGeometry(spec, load_model(spec))
+        cfg = envs.default_config()
+        starts = geo.free_points(cfg.start_clearance, region=spec.start_region)
+        goals = geo.free_points(cfg.goal_clearance, region=spec.goal_region)
+        p = starts[rng.integers(len(starts), size=4000)]
+        g = goals[rng.integers(len(goals), size=4000)]
+        keep = np.linalg.norm(g - p, axis=1) >= spec.min_start_goal_distance
+        p, g = p[keep], g[keep]
+        t = np.linspace(0.0, 1.0, 200)[None, :, None]
+        seg = p[:, None] + t * (g - p)[:, None]  # points along each straight line
+        clear = geo.clearance(seg.reshape(-1, 2)).reshape(seg.shape[:2])
+        near_wall = (np.abs(seg[..., 1] - y) < 0.1) & (seg[..., 0] > x0) & (seg[..., 0] < x1)
+        return float(np.mean(np.any(near_wall & (clear <= 0.0), axis=1))), geo
+
+    frac, geo = blocked_fraction("office_partitioned")
+    assert 0.25 <= frac <= 0.45, frac
+    assert blocked_fraction("office")[0] == 0.0
+    half_diagonal = float(np.hypot(0.306, 0.29))  # the chassis (xml/ugv.xml)
+    ends = np.array([[x0 - 0.55, y], [x1 + 0.55, y]], np.float32)
+    assert np.all(geo.clearance(ends) > half_diagonal)  # the robot turns in place there

@@ -284,7 +284,8 @@ def maze_forward() -> SceneWriter:
     return maze("maze_forward", MAZE_FORWARD_ROUTE, MAZE_FORWARD_BRANCHES)
 
 
-SCENES = {"office": office, "office_partitioned": office_partitioned, "canteen": canteen, "maze": maze, "maze_forward": maze_forward}
+SCENES = {"office": office, "office_partitioned": office_partitioned, "canteen": canteen,
+          "maze": maze, "maze_forward": maze_forward}
 
 
 def main() -> None:
