@@ -34,6 +34,16 @@ train_eirm() {
                  --total-steps ${TOTAL:-100000}" --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
 }
 
+# frames/s of one camera method ($1) alone at 4,096 envs, 128 x 160, in a process of its own
+# timed out at $2 s (default 60); the rows of every method timed so far merged into
+# $OUT/bench_render.json after each
+render_row() {
+  mkdir -p /tmp/fr
+  echo "== bench_render 4096 $1"; timeout ${2:-60} python experiments/bench_render.py --scenes office \
+    --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $1 --json "/tmp/fr/$1.json"
+  python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/fr/*.json')) for r in json.load(open(f))], open('$OUT/bench_render.json','w'), indent=1)"
+}
+
 # the deployed step at batch 1, without and with XLA's command buffers (CUDA graphs) for every
 # op; $1 each run's time box (s)
 act_benches() {
@@ -179,13 +189,7 @@ fused)
   # kernel compiled by Triton (pytest's wheel carried); frames/s of it and of the reference
   # camera, one process per method (their rows merged into one JSON after each); the env step
   # at 4,096 envs with it; other blocks and no culling; the deployed step
-  render_row() {
-    echo "== bench_render 4096 $1"; timeout ${2:-60} python experiments/bench_render.py --scenes office \
-      --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $1 --json "/tmp/fr/$1.json"
-    python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/fr/*.json')) for r in json.load(open(f))], open('$OUT/bench_render.json','w'), indent=1)"
-  }
   {
-    mkdir -p /tmp/fr
     render_row camera_fused 100  # first: it shows at once whether Triton compiles the kernel
     echo "== tests/test_fused_camera.py on the GPU (compiled)"
     # (JAX_PLATFORMS=cuda: tests/conftest.py otherwise pins the CPU, as session 9 found)
@@ -204,11 +208,7 @@ fused)
 fused_rows)
   # the fused camera's and the env step's rows only (`fused`'s first, third and fourth stages),
   # for a call of under 5 minutes: frames/s of the fused and the reference camera, one process
-  # each, then env steps/s at 4,096 envs with each
-  render_row() {
-    echo "== bench_render 4096 $1"; timeout ${2:-60} python experiments/bench_render.py --scenes office \
-      --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $1 --json "$OUT/$1.json"
-  }
+  # each (merged into bench_render.json), then env steps/s at 4,096 envs with each
   {
     render_row camera_fused 90
     render_row camera 60
