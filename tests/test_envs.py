@@ -327,7 +327,8 @@ def test_office_partitioned_puts_a_passable_wall_across_the_line_to_the_goal():
 
     def blocked_fraction(name):
         spec = envs.scene_spec(name)
-        geo = SceneGeometry(spec, load_model(spec))
+        model = load_model(spec)
+        geo = SceneGeometry(spec, model)
         cfg = envs.default_config()
         starts = geo.free_points(cfg.start_clearance, region=spec.start_region)
         goals = geo.free_points(cfg.goal_clearance, region=spec.goal_region)
@@ -339,11 +340,11 @@ def test_office_partitioned_puts_a_passable_wall_across_the_line_to_the_goal():
         seg = p[:, None] + t * (g - p)[:, None]  # points along each straight line
         clear = geo.clearance(seg.reshape(-1, 2)).reshape(seg.shape[:2])
         near_wall = (np.abs(seg[..., 1] - y) < 0.1) & (seg[..., 0] > x0) & (seg[..., 0] < x1)
-        return float(np.mean(np.any(near_wall & (clear <= 0.0), axis=1))), geo
+        return float(np.mean(np.any(near_wall & (clear <= 0.0), axis=1))), geo, model
 
-    frac, geo = blocked_fraction("office_partitioned")
+    frac, geo, model = blocked_fraction("office_partitioned")
     assert 0.25 <= frac <= 0.45, frac
     assert blocked_fraction("office")[0] == 0.0
-    half_diagonal = float(np.hypot(0.306, 0.29))  # the chassis (xml/ugv.xml)
+    half_diagonal = float(np.hypot(*model.geom("chassis").size[:2]))
     ends = np.array([[x0 - 0.55, y], [x1 + 0.55, y]], np.float32)
     assert np.all(geo.clearance(ends) > half_diagonal)  # the robot turns in place there
