@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs.noise import add_pixel_noise
 from envs.raycast import GEOM_PLANE, CulledCaster, RayCaster
 from envs.shading import shading, tile_parity
 
@@ -106,6 +107,16 @@ class FisheyeCamera:
         else:
             t, g = self.caster.distance(xpos, xmat, position, dirs)
         return self._shade(xpos, xmat, position, dirs, t, g).reshape(self.height, self.width, 3)
+
+    def observe(self, xpos: jax.Array, xmat: jax.Array, position: jax.Array, yaw: jax.Array,
+                rng: jax.Array, noise_std: float) -> jax.Array:
+        """The observed frame (H, W, 3) uint8: `render` plus Gaussian pixel noise of std
+        `noise_std` (SPEC section 4), quantised (`envs.noise.add_pixel_noise`). The fused
+        camera adds the same noise inside its kernel and writes the uint8 frame itself."""
+        if self.fused is not None:
+            return self.fused.render_uint8(xpos, xmat, position, yaw, rng, noise_std).reshape(
+                self.height, self.width, 3)
+        return add_pixel_noise(rng, self.render(xpos, xmat, position, yaw), noise_std)
 
     def _shade(self, xpos, xmat, position, dirs, distance, geom) -> jax.Array:
         """(R, 3) colours of R rays `dirs` (world frame) from `position` that hit `geom` at

@@ -37,6 +37,7 @@ import numpy as np
 
 from envs.raycast import (GEOM_BOX, GEOM_CAPSULE, GEOM_PLANE, GEOM_SPHERE, INF, SUPPORTED, _capsule,
                           _local_normal, _plane, _recip, _slab, _sphere, _upright_geoms)
+from envs import noise as noise_lib
 from envs.shading import shading, tile_parity
 
 ROW = 16  # floats per geom row of the per-frame table (and the header's length)
@@ -164,9 +165,12 @@ class FusedCamera:
             inverse = np.empty(self.num_rays, np.int32)
             inverse[order[::-1]] = np.arange(order.size, dtype=np.int32)[::-1]
             self._inverse = inverse  # pixel -> its slot in the kernel's order
+            self._pixel_index = order  # slot -> its pixel (the pixel noise's counter)
             d = d[order]
         else:
             d = np.concatenate([d, np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (pad, 1))])
+            self._pixel_index = np.arange(d.shape[0], dtype=np.int32)
+        self._calls = {}
         self._dirs = d  # (R + pad, 3) camera frame, in the kernel's order
         nblocks = d.shape[0] // self.block
         # every geom but the planes is culled; bit n of a block's mask is the n-th of them in
@@ -255,10 +259,18 @@ class FusedCamera:
         return jax.lax.bitcast_convert_type(words, jnp.int32).reshape(-1)
 
     # ------------------------------------------------------------------ the kernel
-    def _kernel(self, tab_ref, ux_ref, uy_ref, uz_ref, *refs):
+    def _kernel(self, tab_ref, ux_ref, uy_ref, uz_ref, *refs, noise_std=None):
+        """One block of pixels. Outputs: the float colours r, g, b (and the hit distance and
+        geom for `cast`); or, with `noise_std` (the uint8 frame: `render_uint8`), the colours
+        with the pixel noise added, quantised and packed r | g << 8 | b << 16 in one int32,
+        the noise read from the frame's two key words and each slot's pixel index."""
         if self.cull:
             mask_ref, refs = refs[0], refs[1:]
-        r_ref, g_ref, b_ref, *hit_refs = refs
+        if noise_std is not None:
+            key_ref, pix_ref, out_ref = refs
+            hit_refs = []
+        else:
+            r_ref, g_ref, b_ref, *hit_refs = refs
         ox, oy, oz, cyaw, syaw = (tab_ref[i] for i in range(5))
         ux, uy, dz = ux_ref[...], uy_ref[...], uz_ref[...]
         dx = cyaw * ux - syaw * uy
@@ -325,14 +337,25 @@ class FusedCamera:
         ldx, ldy = dx * c + dy * s, dy * c - dx * s  # |n . d| in the geom frame
         facing = jnp.abs(n[0] * ldx + n[1] * ldy + n[2] * dz)
         light = shading(facing, t, row(_FLOOR) > 0.5, tile_parity(px, py, self._tile))
-        for ref, field, bg in zip((r_ref, g_ref, b_ref), (_R, _G, _B), self._background):
-            ref[...] = jnp.where(found, row(field) * light, bg)
+        colours = [jnp.where(found, row(field) * light, bg)
+                   for field, bg in zip((_R, _G, _B), self._background)]
+        if noise_std is not None:
+            if noise_std > 0:
+                z = noise_lib.pixel_normals(key_ref[0], key_ref[1], pix_ref[...])
+                colours = [x + np.float32(noise_std) * zc for x, zc in zip(colours, z)]
+            q = [noise_lib.quantise(x) for x in colours]
+            out_ref[...] = q[0] | (q[1] << 8) | (q[2] << 16)
+            return
+        for ref, x in zip((r_ref, g_ref, b_ref), colours):
+            ref[...] = x
         if hit_refs:
             hit_refs[0][...] = best_t
             hit_refs[1][...] = best_j
 
-    @functools.cached_property
-    def _call(self):
+    def _call(self, variant):
+        """The pallas_call of `variant`: ("colours", with_hits) or ("uint8", noise std)."""
+        if variant in self._calls:
+            return self._calls[variant]
         from jax.experimental import pallas as pl
 
         backend = jax.default_backend()
@@ -351,32 +374,42 @@ class FusedCamera:
         n = self._dirs.shape[0]
         width = ROW * (self.geom_ids.size + 1)
         lane = pl.BlockSpec((self.block,), lambda i: (i,))
-
-        def call(with_hits):
+        specs = [pl.BlockSpec((width,), lambda i: (0,)), lane, lane, lane]
+        if self.cull:  # each block's mask words
+            specs.append(pl.BlockSpec((self.mask_words,), lambda i: (i,)))
+        kind, arg = variant
+        kernel = self._kernel
+        if kind == "uint8":  # the frame's two key words, each slot's pixel index
+            specs += [pl.BlockSpec((2,), lambda i: (0,)), lane]
+            outs = [jax.ShapeDtypeStruct((n,), jnp.int32)]
+            kernel = functools.partial(self._kernel, noise_std=float(arg))
+        else:
             outs = [jax.ShapeDtypeStruct((n,), jnp.float32)] * 3
-            if with_hits:
+            if arg:
                 outs += [jax.ShapeDtypeStruct((n,), jnp.float32),
                          jax.ShapeDtypeStruct((n,), jnp.int32)]
-            specs = [pl.BlockSpec((width,), lambda i: (0,)), lane, lane, lane]
-            if self.cull:  # each block's mask words
-                specs.append(pl.BlockSpec((self.mask_words,), lambda i: (i,)))
-            return pl.pallas_call(
-                self._kernel, out_shape=tuple(outs), grid=(n // self.block,),
-                in_specs=specs, out_specs=tuple([lane] * len(outs)), interpret=interpret,
-                compiler_params=params, name="fused_fisheye")
+        self._calls[variant] = pl.pallas_call(
+            kernel, out_shape=tuple(outs), grid=(n // self.block,),
+            in_specs=specs, out_specs=tuple([lane] * len(outs)), interpret=interpret,
+            compiler_params=params, name="fused_fisheye")
+        return self._calls[variant]
 
-        return {False: call(False), True: call(True)}
-
-    def _run(self, with_hits, xpos, xmat, position, yaw):
+    def _args(self, xpos, xmat, position, yaw):
         d = jnp.asarray(self._dirs)
         args = [self.table(xpos, xmat, position, yaw), d[:, 0], d[:, 1], d[:, 2]]
         if self.cull:
             args.append(self.cull_mask(xpos, xmat, jnp.asarray(position, jnp.float32), yaw))
-        outs = self._call[with_hits](*args)
-        if self.cull:  # back to pixel order
-            inverse = jnp.asarray(self._inverse)
-            return [x[inverse] for x in outs]
-        return [x[:self.num_rays] for x in outs]
+        return args
+
+    def _pixel_order(self, x):
+        """A kernel output (slots,) back in pixel order (R,)."""
+        if self.cull:
+            return x[jnp.asarray(self._inverse)]
+        return x[:self.num_rays]
+
+    def _run(self, with_hits, xpos, xmat, position, yaw):
+        outs = self._call(("colours", with_hits))(*self._args(xpos, xmat, position, yaw))
+        return [self._pixel_order(x) for x in outs]
 
     def render(self, xpos, xmat, position, yaw) -> jax.Array:
         """Colours (R, 3) float32 of one frame, in pixel order."""
@@ -388,3 +421,17 @@ class FusedCamera:
         r, g, b, t, j = self._run(True, xpos, xmat, position, yaw)
         geom = jnp.where(j >= 0, jnp.asarray(self.geom_ids)[jnp.maximum(j, 0)], -1)
         return jnp.stack([r, g, b], axis=-1), t, geom
+
+    def render_uint8(self, xpos, xmat, position, yaw, rng: jax.Array, noise_std: float
+                     ) -> jax.Array:
+        """The observed frame (R, 3) uint8 in pixel order: the colours plus Gaussian pixel noise
+        of std `noise_std` (0-255 units), quantised, all in the kernel, which writes 4 bytes a
+        pixel instead of 12. The noise is `envs.noise.add_pixel_noise`'s, pixel for pixel (its
+        counter-based generator keyed by `rng`), so this equals `add_pixel_noise(rng,
+        render(...))` but where a colour lies within rounding of a quantisation boundary."""
+        if noise_std < 0:
+            raise ValueError(f"noise_std={noise_std!r} is invalid; allowed: >= 0")
+        args = self._args(xpos, xmat, position, yaw)
+        args += [noise_lib.pixel_noise_key(rng), jnp.asarray(self._pixel_index)]
+        packed = self._pixel_order(self._call(("uint8", float(noise_std)))(*args)[0])
+        return jax.lax.bitcast_convert_type(packed, jnp.uint8)[:, :3]

@@ -435,8 +435,8 @@ class NavEnv:
         obs = {"state": state_vec, "ranges": ranges}  # ranges: the rangefinder ring (m)
         if self.camera is not None:
             cam_pos = mount_position(x, y, yaw, self.camera_offset)
-            frame = self.camera.render(data.geom_xpos, data.geom_xmat, cam_pos, yaw)
-            frame = noise_lib.add_pixel_noise(k_pix, frame, cfg.pixel_noise_std)
+            frame = self.camera.observe(data.geom_xpos, data.geom_xmat, cam_pos, yaw, k_pix,
+                                        cfg.pixel_noise_std)
             restart = jnp.stack([frame] * 3)
             if prev_image is None:
                 obs["image"] = restart

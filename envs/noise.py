@@ -236,14 +236,78 @@ def standard_normal_pairs(rng: jax.Array, shape) -> jax.Array:
     of std 3 in 0-255 units can show)."""
     size = int(np.prod(shape))
     bits = jax.random.bits(rng, ((size + 1) // 2,), jnp.uint32)
-    u1 = ((bits >> 16).astype(jnp.float32) + 0.5) * np.float32(1.0 / 65536)  # in (0, 1)
-    u2 = (bits & 0xFFFF).astype(jnp.float32) * np.float32(2.0 * np.pi / 65536)
+    z1, z2 = _box_muller(jax.lax.bitcast_convert_type(bits, jnp.int32))
+    return jnp.concatenate([z1, z2])[:size].reshape(shape)
+
+
+# ---------------------------------------------------------------- counter-based pixel noise
+# The pixel noise's generator: a keyed hash of (key, counter) in 32-bit integer arithmetic,
+# elementwise, so the same function runs in XLA and inside the fused camera's Pallas kernel
+# (envs.fused_camera), which then adds the noise and writes uint8 colours itself. Per frame only
+# the two key words come from threefry (`pixel_noise_key`); every pixel's words are
+# fmix32(fmix32(counter * golden + k0) ^ k1), MurmurHash3's 32-bit finaliser twice. For a fixed
+# key this is a bijection of the counter (an odd multiplier, additions, xors and fmix32 are all
+# invertible mod 2^32), so no two pixels of a frame share a word; different keys give streams
+# that are independent to the tests' resolution (tests/test_noise.py). Signed int32 throughout
+# (wrapping multiplies, logical shifts), which Triton and XLA treat alike.
+_GOLDEN = np.int32(0x9E3779B9 - (1 << 32))
+_FMIX1 = np.int32(0x85EBCA6B - (1 << 32))
+_FMIX2 = np.int32(0xC2B2AE35 - (1 << 32))
+
+
+def _fmix32(x):
+    srl = jax.lax.shift_right_logical
+    x = x ^ srl(x, np.int32(16))
+    x = x * _FMIX1
+    x = x ^ srl(x, np.int32(13))
+    x = x * _FMIX2
+    return x ^ srl(x, np.int32(16))
+
+
+def hash_bits(k0, k1, counter):
+    """32 random bits (as int32) for each int32 `counter`, under the key words (k0, k1)."""
+    return _fmix32(_fmix32(counter * _GOLDEN + k0) ^ k1)
+
+
+def _box_muller(bits):
+    """Two standard normals from each int32 word: its 16-bit halves as the two uniforms."""
+    srl = jax.lax.shift_right_logical
+    u1 = (srl(bits, np.int32(16)).astype(jnp.float32) + 0.5) * np.float32(1.0 / 65536)
+    u2 = (bits & np.int32(0xFFFF)).astype(jnp.float32) * np.float32(2.0 * np.pi / 65536)
     r = jnp.sqrt(-2.0 * jnp.log(u1))
-    return jnp.concatenate([r * jnp.cos(u2), r * jnp.sin(u2)])[:size].reshape(shape)
+    return r * jnp.cos(u2), r * jnp.sin(u2)
+
+
+def pixel_noise_key(rng: jax.Array) -> jax.Array:
+    """The two int32 key words of one frame's pixel noise, drawn from the threefry key `rng`."""
+    return jax.lax.bitcast_convert_type(jax.random.bits(rng, (2,), jnp.uint32), jnp.int32)
+
+
+def pixel_normals(k0, k1, pixel):
+    """Three standard normals (the R, G, B channels' noise) for each int32 pixel index, from
+    the two hashed words 2 p and 2 p + 1 (the second word's sine is not used)."""
+    pixel2 = pixel * np.int32(2)
+    zr, zg = _box_muller(hash_bits(k0, k1, pixel2))
+    zb, _ = _box_muller(hash_bits(k0, k1, pixel2 + np.int32(1)))
+    return zr, zg, zb
+
+
+def quantise(colour):
+    """A float colour in 0-255 units to its uint8 value (rounding half up, then clipping), the
+    same in XLA and in the fused kernel, as an int32 in [0, 255]."""
+    return jnp.clip(jnp.floor(colour + 0.5), 0.0, 255.0).astype(jnp.int32)
 
 
 def add_pixel_noise(rng: jax.Array, image: jax.Array, std: float) -> jax.Array:
-    """Additive Gaussian pixel noise on a float image in [0, 255]; returns uint8."""
+    """Additive Gaussian pixel noise of std `std` (0-255 units) on a float image (..., 3) in
+    [0, 255], by the counter-based generator (`pixel_normals`, pixel p of the flattened image
+    counting from 0); returns uint8. The fused camera computes the same in its kernel."""
+    if image.shape[-1] != 3:
+        raise ValueError(f"add_pixel_noise takes (..., 3) RGB images; got shape {image.shape}")
     if std > 0:
-        image = image + std * standard_normal_pairs(rng, image.shape).astype(image.dtype)
-    return jnp.clip(jnp.round(image), 0, 255).astype(jnp.uint8)
+        key = pixel_noise_key(rng)
+        pixel = jnp.arange(int(np.prod(image.shape[:-1])), dtype=jnp.int32).reshape(
+            image.shape[:-1])
+        z = jnp.stack(pixel_normals(key[0], key[1], pixel), -1)
+        image = image + np.float32(std) * z.astype(image.dtype)
+    return quantise(image).astype(jnp.uint8)

@@ -3,6 +3,8 @@
     python experiments/bench_env.py --scene office --num-envs 1,16 --steps 50
     python experiments/bench_env.py --scene office --num-envs 1,256,1024,4096   # on a GPU
         [--cameras auto,reference,fused]   # the camera methods timed (default: auto)
+        [--cameras fused,fused_xla_noise]  # the fused camera's pixel noise in its kernel
+                                           # (the env's) against after it, in XLA (before)
 
 Each measurement runs `--steps` auto-reset steps of N environments inside one jitted
 `lax.scan` (random actions), after a warm-up call, and reports the median of `--repeats` timed
@@ -24,6 +26,7 @@ import jax
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import envs  # noqa: E402
 from envs.nav_env import mount_position  # noqa: E402
+from envs.noise import add_pixel_noise  # noqa: E402
 
 
 def _timed(fn, *args, repeats):
@@ -40,8 +43,14 @@ def _timed(fn, *args, repeats):
 
 def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int, repeats: int,
           noise: str, camera: str = "auto"):
+    xla_noise = camera == "fused_xla_noise"
     env = envs.AutoReset(envs.make(scene, render=render, image_height=height,
-                                   image_width=width, noise=noise, camera_method=camera))
+                                   image_width=width, noise=noise,
+                                   camera_method="fused" if xla_noise else camera))
+    if xla_noise:  # the env step as before the noise moved into the kernel: float frames out
+        cam = env.env.camera  # of the kernel, then add_pixel_noise's XLA ops
+        cam.observe = lambda xpos, xmat, pos, yaw, rng, std: add_pixel_noise(
+            rng, cam.render(xpos, xmat, pos, yaw), std)
     reset = jax.jit(jax.vmap(env.reset))
 
     def rollout(state, key):
@@ -61,7 +70,7 @@ def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int,
     compiled = roll.lower(state, jax.random.PRNGKey(1)).compile()
     t_compile = time.perf_counter() - t0
     t_run, (state, _) = _timed(compiled, state, jax.random.PRNGKey(1), repeats=repeats)
-    method = env.env.camera.method if render else None
+    method = (camera if xla_noise else env.env.camera.method) if render else None
     row = dict(scene=scene, num_envs=n, render=render, camera=method,
                culled=method == "culled", height=height, width=width,
                steps=steps, seconds=t_run, steps_per_s=n * steps / t_run,
@@ -98,7 +107,9 @@ def main(argv=None):
     p.add_argument("--no-render-only", action="store_true", help="skip the rendering runs")
     p.add_argument("--cameras", default="auto",
                    help="comma-separated camera methods to time with rendering on: auto or any "
-                        "of envs.camera.CAMERA_METHODS (reference, culled, fused)")
+                        "of envs.camera.CAMERA_METHODS (reference, culled, fused), or "
+                        "fused_xla_noise (the fused camera with the pixel noise after its "
+                        "kernel, in XLA)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []

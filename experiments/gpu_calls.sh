@@ -199,7 +199,7 @@ fused)
     echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
     XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
-      --cameras fused,reference --json "$OUT/bench_env_4096.json"
+      --cameras fused,fused_xla_noise,reference --json "$OUT/bench_env_4096.json"
     echo "== bench_act"; timeout 75 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32,bfloat16 --profile /tmp/actprof --json "$OUT/bench_act.json"
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
@@ -209,13 +209,18 @@ fused_rows)
   # the fused camera's and the env step's rows only (`fused`'s first, third and fourth stages),
   # for a call of under 5 minutes: frames/s of the fused and the reference camera, one process
   # each (merged into bench_render.json), then env steps/s at 4,096 envs with each
+  # (fused_xla_noise: the pixel noise after the kernel, in XLA, as before session 16 moved it
+  # into the kernel), then the in-kernel noise's tests compiled by Triton
   {
     render_row camera_fused 90
     render_row camera 60
     echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 110 python \
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 150 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
-      --cameras fused,reference --json "$OUT/bench_env_4096.json"
+      --cameras fused,fused_xla_noise,reference --json "$OUT/bench_env_4096.json"
+    echo "== the fused camera's uint8 frames and env observations on the GPU (compiled)"
+    JAX_PLATFORMS=cuda timeout 100 python -m pytest -o addopts="" -q -x \
+      tests/test_fused_camera.py -k "block_sizes or env_observations"
   } > "$OUT/log.txt" 2>&1
   ;;
 scaling)

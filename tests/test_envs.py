@@ -259,7 +259,7 @@ def test_a_jax_without_pallas_triton_takes_the_reference_camera(monkeypatch):
     fused = envs.make("office", image_height=8, image_width=10, camera_method="fused")
     monkeypatch.setattr(fused_camera.jax, "default_backend", lambda: "gpu")
     with pytest.raises(ValueError, match="Triton backend.*camera_method='reference'"):
-        fused.camera.fused._call
+        fused.camera.fused._call(("colours", False))
     assert envs.make("office", image_height=64, image_width=80,
                      camera_method="reference").camera.culled is None
     with pytest.raises(ValueError, match="min_start_goal_distance=100"):

@@ -3,11 +3,13 @@ on every registered scene. On the CPU the kernel runs through Pallas's interpret
 (`pytest tests/test_fused_camera.py` there) the same test checks the compiled Triton kernel."""
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
 import envs
+from envs import noise
 from envs.camera import BACKGROUND, FLOOR_TILE, FisheyeCamera, rotate_yaw
 from envs.fused_camera import FusedCamera
 
@@ -78,22 +80,36 @@ def test_fused_camera_matches_mj_ray_and_the_reference(scene):
 
 def test_fused_camera_block_sizes_agree_and_bad_input_is_refused():
     """Every block size, with and without the culling, renders the same frame (the padding of
-    the last block is cut off); an unknown block size, an unknown method and a tilted geom are
-    refused by name."""
+    the last block is cut off), and the same uint8 frame with the pixel noise added in the
+    kernel; an unknown block size, an unknown method, a negative noise std and a tilted geom
+    are refused by name."""
     env = envs.make("maze", image_height=20, image_width=24, camera_method="reference")
     model, cam = env.mj_model, env.camera
     data, origins, yaw = _poses(env, 2, seed=3)
     xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
-    out = []
+    out, quantised = [], []
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
     # 480 pixels: one partial block of 512, eight blocks of 64 less 32
     for block, cull in ((64, True), (512, True), (64, False)):
         fused = FusedCamera(model, cam.caster.geom_ids, cam.directions, cam.colours, BACKGROUND,
                             FLOOR_TILE, block=block, cull=cull)
         out.append(np.asarray(jax.jit(jax.vmap(lambda o, y: fused.render(xpos, xmat, o, y)))(
             origins, yaw)))
+        quantised.append(np.asarray(jax.jit(jax.vmap(
+            lambda o, y, k: fused.render_uint8(xpos, xmat, o, y, k, 3.0)))(origins, yaw, keys)))
     assert out[0].shape == (2, 480, 3)
     for other in out[1:]:
         np.testing.assert_allclose(out[0], other, atol=1e-3)
+    # the kernel's noise is add_pixel_noise's, pixel for pixel, in every block layout
+    want = np.stack([np.asarray(noise.add_pixel_noise(k, jnp.asarray(f), 3.0))
+                     for k, f in zip(keys, out[0])]).astype(np.int16)
+    for got in quantised:
+        assert got.dtype == np.uint8 and got.shape == (2, 480, 3)
+        diff = np.abs(got.astype(np.int16) - want)
+        assert diff.max() <= 1 and np.mean(diff == 0) >= 0.99
+    assert np.abs(quantised[0].astype(np.int16) - np.round(out[0])).std() > 1.5  # noisy
+    with pytest.raises(ValueError, match="noise_std=-1.0 is invalid; allowed: >= 0"):
+        fused.render_uint8(xpos, xmat, origins[0], yaw[0], keys[0], -1.0)
     with pytest.raises(ValueError, match="block=100 is invalid; allowed: 64, 128"):
         FusedCamera(model, cam.caster.geom_ids, cam.directions, cam.colours, BACKGROUND,
                     FLOOR_TILE, block=100)
@@ -143,10 +159,13 @@ def test_fused_kernel_lowers_to_triton_for_cuda(scene, monkeypatch):
     data, origins, yaw = _poses(env, 2, seed=1)
     xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    for cull, hits, seeds in ((True, True, False), (False, False, False), (True, False, True)):
+    key = jax.random.PRNGKey(0)
+    for cull, out, seeds in ((True, "hits", False), (False, "colours", False),
+                             (True, "colours", True), (True, "uint8", False)):
         fused = FusedCamera(env.mj_model, cam.caster.geom_ids, cam.directions, cam.colours,
                             BACKGROUND, FLOOR_TILE, block=64, cull=cull, interpret=False)
-        fn = fused.cast if hits else fused.render
+        fn = {"hits": fused.cast, "colours": fused.render,  # the last: in-kernel pixel noise
+              "uint8": lambda *a: fused.render_uint8(*a, key, 3.0)}[out]
         batched = jax.vmap(lambda o, y: fn(xpos, xmat, o, y))
         args = (origins, yaw)
         if seeds:  # vmapped seeds around vmapped envs, as training with --seeds runs it

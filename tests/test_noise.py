@@ -84,6 +84,74 @@ def test_pixel_noise_sampler_is_standard_normal():
     assert abs(np.corrcoef(z, other)[0, 1]) < 0.01
 
 
+def _np_fmix32(x):
+    x = x ^ (x >> np.uint32(16))
+    x = x * np.uint32(0x85EBCA6B)
+    x = x ^ (x >> np.uint32(13))
+    x = x * np.uint32(0xC2B2AE35)
+    return x ^ (x >> np.uint32(16))
+
+
+def test_pixel_hash_matches_an_unsigned_numpy_reference_and_is_a_permutation():
+    """The int32 hash is MurmurHash3's finaliser twice in unsigned 32-bit arithmetic (NumPy
+    reference here); for a fixed key no two counters share a word."""
+    k0, k1 = np.uint32(0xDEADBEEF), np.uint32(0x01234567)
+    counter = np.arange(200_000, dtype=np.uint32)
+    with np.errstate(over="ignore"):
+        want = _np_fmix32(_np_fmix32(counter * np.uint32(0x9E3779B9) + k0) ^ k1)
+    got = noise.hash_bits(jnp.int32(k0.view(np.int32)), jnp.int32(k1.view(np.int32)),
+                          jnp.asarray(counter.view(np.int32)))
+    np.testing.assert_array_equal(np.asarray(got).view(np.uint32), want)
+    assert np.unique(want).size == counter.size
+
+
+def test_pixel_noise_generator_is_standard_normal_and_independent():
+    """The counter-based pixel normals against SciPy's normal (KS, moments) and free of
+    correlation between channels, neighbouring pixels, consecutive frames' keys and envs."""
+    from scipy import stats
+
+    h, w = 128, 160
+    pixel = jnp.arange(h * w, dtype=jnp.int32)
+    keys = jax.vmap(noise.pixel_noise_key)(jax.random.split(jax.random.PRNGKey(5), 4))
+    frames = jax.vmap(lambda k: jnp.stack(noise.pixel_normals(k[0], k[1], pixel), -1))(keys)
+    z = np.asarray(frames)  # (4 keys, pixels, 3 channels)
+    flat = z.ravel()
+    assert np.all(np.isfinite(flat))
+    assert stats.kstest(flat, "norm").pvalue > 1e-3
+    assert abs(flat.mean()) < 0.01 and abs(flat.std() - 1.0) < 0.01
+    assert abs(stats.kurtosis(flat)) < 0.05
+    for a, b in ((0, 1), (0, 2), (1, 2)):  # channels of one pixel
+        assert abs(np.corrcoef(z[..., a].ravel(), z[..., b].ravel())[0, 1]) < 0.01
+    assert abs(np.corrcoef(z[:, :-1].ravel(), z[:, 1:].ravel())[0, 1]) < 0.01  # neighbours
+    assert abs(np.corrcoef(z[:, :-w].ravel(), z[:, w:].ravel())[0, 1]) < 0.01  # rows
+    for i in range(3):  # frames of other keys, pixel for pixel
+        assert abs(np.corrcoef(z[i].ravel(), z[i + 1].ravel())[0, 1]) < 0.01
+    # keys that differ in one bit of one word still give unrelated frames
+    k = np.asarray(keys[0]).copy()
+    k1 = k.copy()
+    k1[0] ^= 1
+    other = np.asarray(jnp.stack(noise.pixel_normals(k1[0], k1[1], pixel), -1))
+    assert abs(np.corrcoef(z[0].ravel(), other.ravel())[0, 1]) < 0.01
+    assert np.mean(np.isclose(z[0], other)) < 0.01
+
+
+def test_add_pixel_noise_rounds_half_up_clips_and_counts_pixels_row_major():
+    """Noise-free, the conversion rounds half up and clips; with noise, pixel p of the
+    flattened image gets `pixel_normals(key, p)` (what the fused camera's kernel adds)."""
+    img = jnp.asarray([[[0.5, 1.49, 254.5], [-3.0, 300.0, 7.5]]], jnp.float32)  # (1, 2, 3)
+    np.testing.assert_array_equal(np.asarray(noise.add_pixel_noise(jax.random.PRNGKey(0), img,
+                                                                   0.0)),
+                                  [[[1, 1, 255], [0, 255, 8]]])
+    rng = jax.random.PRNGKey(9)
+    frame = jnp.full((3, 4, 3), 100.0)
+    out = np.asarray(noise.add_pixel_noise(rng, frame, 3.0)).reshape(-1, 3).astype(np.float64)
+    key = noise.pixel_noise_key(rng)
+    z = np.stack(noise.pixel_normals(key[0], key[1], jnp.arange(12, dtype=jnp.int32)), -1)
+    np.testing.assert_array_equal(out, np.clip(np.floor(100.0 + 3.0 * z + 0.5), 0, 255))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3\) RGB images; got shape \(4, 4\)"):
+        noise.add_pixel_noise(rng, jnp.zeros((4, 4)), 3.0)
+
+
 def test_bad_ranges():
     with pytest.raises(ValueError, match="bias_min"):
         noise.NoiseRange(1.0, 0.0, 0.1, 0.1)
