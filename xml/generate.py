@@ -2,8 +2,9 @@
 maze.xml, maze_forward.xml).
 
 The scenes are furnished rooms made of many boxes; writing them by hand invites typos, so this
-script lays them out and the XML it writes is committed. `tests/test_scenes_xml.py` checks that
-the committed files match what this script writes. Run from anywhere:
+script lays them out and the XML it writes is committed.
+`tests/test_package.py::test_generated_xml_is_committed` checks that the committed files match
+what this script writes. Run from anywhere:
 
     python xml/generate.py
 
