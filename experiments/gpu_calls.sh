@@ -218,6 +218,8 @@ fused_rows)
     XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 150 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
       --cameras fused,fused_xla_noise,reference --json "$OUT/bench_env_4096.json"
+    echo "== bench_noise"; timeout 40 python experiments/bench_noise.py --num-envs 1024,4096 \
+      --sizes 128x160 --json "$OUT/bench_noise.json"
     echo "== the fused camera's uint8 frames and env observations on the GPU (compiled)"
     JAX_PLATFORMS=cuda timeout 100 python -m pytest -o addopts="" -q -x \
       tests/test_fused_camera.py -k "block_sizes or env_observations"
