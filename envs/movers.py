@@ -2,8 +2,9 @@
 
 Each mover walks in a straight line at a speed drawn per episode from its `speed_range`
 (U(0.5, 1.5) m/s for the canteen's pedestrians, paper Sec. III-A) and reflects off the edges of
-its lane rectangle, the way a person turns at a wall. Pure and jittable; the env writes the
-positions into the mocap bodies before every physics step.
+its lane rectangle, the way a person turns at a wall. A mover of speed range (0, 0) stands where
+its episode put it: `office_walls`'s partition walls, placed anew every episode. Pure and
+jittable; the env writes the positions into the mocap bodies before every physics step.
 """
 
 from __future__ import annotations
@@ -36,13 +37,14 @@ class Movers:
         self.speed = np.array([s.speed_range for s in specs], np.float32).reshape(-1, 2)
 
     def reset(self, rng: jax.Array, avoid: jax.Array, min_distance: float) -> MoverState:
-        """Random positions in the lanes (kept `min_distance` from `avoid` where the lane allows),
-        speeds and headings."""
+        """Random positions in the lanes (kept `min_distance` from every point of `avoid`, (2,)
+        or (P, 2), where the lane allows), speeds and headings."""
         m = self.count
         k_pos, k_speed, k_dir = jax.random.split(rng, 3)
         u = jax.random.uniform(k_pos, (m, _CANDIDATES, 2))
         cand = self.lo[:, None] + u * (self.hi - self.lo)[:, None]  # (M, K, 2)
-        dist = jnp.linalg.norm(cand - avoid, axis=-1)  # (M, K)
+        avoid = jnp.reshape(avoid, (-1, 2))
+        dist = jnp.min(jnp.linalg.norm(cand[:, :, None] - avoid, axis=-1), -1)  # (M, K)
         # the first candidate far enough away, else the farthest one
         score = jnp.where(dist >= min_distance, 1e6 - jnp.arange(_CANDIDATES), dist)
         position = jnp.take_along_axis(cand, jnp.argmax(score, 1)[:, None, None], 1)[:, 0]

@@ -128,7 +128,8 @@ class EnvConfig:
     goal_clearance: float = 0.35
     """Minimum distance from a goal to static obstacles (the chassis fits beside it)."""
     mover_start_distance: float = 1.5
-    """Pedestrians start at least this far from the robot where their lane allows."""
+    """Movers (pedestrians, the office_walls partitions) start at least this far (centre to
+    centre) from the robot and from the goal where their lane allows."""
     physics_contacts: bool = False
     """Simulate contact forces between chassis and obstacles. Off by default: an episode ends
     at the first collision (detected by the rangefinder), so contact forces would only act in
@@ -352,7 +353,8 @@ class NavEnv:
                                                              self.config.success_radius)
         goal = goals[jax.random.categorical(k_goal, jnp.where(far, 0.0, -jnp.inf))]
         yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
-        movers = self.movers.reset(k_movers, start, self.config.mover_start_distance)
+        movers = self.movers.reset(k_movers, jnp.stack([start, goal]),
+                                   self.config.mover_start_distance)
         data = mjx.make_data(self.mjx_model, device=jax.local_devices()[0])  # see put_model
         data = data.replace(qpos=jnp.array([start[0], start[1], yaw]),
                             mocap_pos=self._mocap(data.mocap_pos, goal, movers))

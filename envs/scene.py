@@ -79,7 +79,8 @@ class SceneSpec:
     alert_limit: Optional[float] = None
     """AL in metres; default from `dynamic` (Table III: 0.5 static, 0.3 dynamic)."""
     dynamic: Optional[bool] = None
-    """Whether the scene has moving obstacles; default: whether it has `movers`."""
+    """Whether the scene has moving obstacles; default: whether a mover's speed range reaches
+    above 0 (movers of speed 0, walls placed anew each episode, stand still)."""
     training: bool = True
     """False for scenes kept unseen for generalisation tests (maze)."""
     start_region: Optional[Rect] = None
@@ -93,7 +94,7 @@ class SceneSpec:
 
     def __post_init__(self):
         if self.dynamic is None:
-            object.__setattr__(self, "dynamic", bool(self.movers))
+            object.__setattr__(self, "dynamic", any(m.speed_range[1] > 0 for m in self.movers))
         if self.alert_limit is None:
             object.__setattr__(self, "alert_limit", 0.3 if self.dynamic else 0.5)
         if self.alert_limit <= 0:

@@ -12,6 +12,20 @@ WALL_THICKNESS = 0.1
 # robot must drive round, as it must in the maze; the office's own furniture is unchanged.
 OFFICE_PARTITION = (-2.2, 2.2, 0.0)
 
+# office_walls (session 16): the office plus partition walls that stand somewhere else every
+# episode (mocap boxes as movers of speed 0): (half length, "x" or "y" for the wall's long axis,
+# the rectangle its centre is drawn in). Two along x, two along y, 1.5 m high, the maze's wall
+# thickness; kept 1.5 m (centre to centre, EnvConfig.mover_start_distance) from the start and
+# the goal. A layout the agent cannot learn by heart: the maze zero-shot question (issue 11) is
+# whether one that must read walls from its camera carries that to the maze.
+OFFICE_WALLS = (
+    (1.0, "x", (-3.6, 3.6, -3.2, 3.2)),
+    (1.0, "x", (-3.6, 3.6, -3.2, 3.2)),
+    (0.75, "y", (-4.0, 4.0, -2.6, 2.6)),
+    (0.75, "y", (-4.0, 4.0, -2.6, 2.6)),
+)
+OFFICE_WALL_HEIGHT = 1.5
+
 # Canteen pedestrian lanes (xmin, xmax, ymin, ymax) and walking axis.
 CANTEEN_LANES = (
     ((-5.4, 4.4, -0.9, 0.9), "x"),    # central aisle
@@ -99,6 +113,15 @@ OFFICE_PARTITIONED = SceneSpec(
                 "central aisle",
 )
 
+OFFICE_WALLS_SCENE = SceneSpec(
+    name="office_walls",
+    xml="office_walls.xml",
+    description="static office, variant: the office with four partition walls placed anew "
+                "every episode",
+    movers=tuple(MoverSpec(lane=region, axis="free", speed_range=(0.0, 0.0))
+                 for _, _, region in OFFICE_WALLS),
+)
+
 CANTEEN = SceneSpec(
     name="canteen",
     xml="canteen.xml",
@@ -127,4 +150,4 @@ MAZE = _maze("maze", "unseen maze (Fig. 3c): corridors 0.8-1.5 m, six turns, 3 m
 MAZE_FORWARD = _maze("maze_forward", "unseen maze, variant: corridors 0.8-1.5 m, four turns "
                      "toward the goal, blind corners, 3 moving obstacles", MAZE_FORWARD_ROUTE)
 
-BUILTIN_SCENES = (OFFICE, OFFICE_PARTITIONED, CANTEEN, MAZE, MAZE_FORWARD)
+BUILTIN_SCENES = (OFFICE, OFFICE_PARTITIONED, OFFICE_WALLS_SCENE, CANTEEN, MAZE, MAZE_FORWARD)

@@ -297,19 +297,23 @@ def test_noise_regime_is_episode_state(small_overrides):
 
 
 def test_scene_spec_defaults_follow_table_iii():
-    """A scene is dynamic when it has movers, and its default alert limit is Table III's
-    (0.5 m static, 0.3 m dynamic); every registered scene agrees."""
+    """A scene is dynamic when it has movers that move (speed above 0), and its default alert
+    limit is Table III's (0.5 m static, 0.3 m dynamic); every registered scene agrees."""
     from envs.scene import MoverSpec, SceneSpec
 
     for name in envs.registered():
         spec = envs.scene_spec(name)
-        assert spec.dynamic == bool(spec.movers)
+        assert spec.dynamic == any(m.speed_range[1] > 0 for m in spec.movers)
         assert spec.alert_limit == (0.3 if spec.dynamic else 0.5)
+    assert envs.scene_spec("canteen").dynamic and not envs.scene_spec("office_walls").dynamic
     still = SceneSpec(name="x", xml="x.xml", description="")
     moving = SceneSpec(name="y", xml="y.xml", description="",
                        movers=(MoverSpec(lane=(0, 1, 0, 0), axis="x"),))
+    standing = SceneSpec(name="v", xml="v.xml", description="",
+                         movers=(MoverSpec(lane=(0, 1, 0, 0), speed_range=(0.0, 0.0)),))
     assert (still.dynamic, still.alert_limit) == (False, 0.5)
     assert (moving.dynamic, moving.alert_limit) == (True, 0.3)
+    assert (standing.dynamic, standing.alert_limit) == (False, 0.5)
     assert SceneSpec(name="z", xml="z.xml", description="", alert_limit=0.2).alert_limit == 0.2
     with pytest.raises(ValueError, match="SceneSpec.alert_limit=-1 is invalid"):
         SceneSpec(name="w", xml="w.xml", description="", alert_limit=-1)
@@ -348,3 +352,51 @@ def test_office_partitioned_puts_a_passable_wall_across_the_line_to_the_goal():
     half_diagonal = float(np.hypot(*model.geom("chassis").size[:2]))
     ends = np.array([[x0 - 0.55, y], [x1 + 0.55, y]], np.float32)
     assert np.all(geo.clearance(ends) > half_diagonal)  # the robot turns in place there
+
+
+def test_office_walls_moves_its_partitions_every_episode_and_keeps_the_goal_reachable():
+    """What the variant is for: its four partition walls (movers of speed 0) stand somewhere
+    else in every episode and never move within one; each stands at least
+    `mover_start_distance` (centre to centre) from the start and the goal; they cross the
+    straight start-goal line in some episodes, and the goal stays reachable through gaps the
+    chassis fits in almost always (grid connectivity over the static and the walls' footprints)."""
+    from scipy import ndimage
+
+    from envs.scene import _point_box_distance
+
+    env = envs.AutoReset(envs.make("office_walls", render=False))
+    inner = env.env
+    geo, n = inner.geometry, 160
+    assert len(geo.mover_geoms) == 4 and not inner.spec.dynamic and inner.spec.alert_limit == 0.5
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), n))
+    walls = np.asarray(state.data.mocap_pos)[:, inner._mover_mocap, :2]  # (n, 4, 2)
+    stepped = jax.jit(jax.vmap(env.step))(state, np.zeros((n, 2), np.float32))
+    moved = np.asarray(stepped.data.mocap_pos)[:, inner._mover_mocap, :2]
+    same_episode = np.asarray(stepped.info["step"]) == 1
+    np.testing.assert_array_equal(moved[same_episode], walls[same_episode])  # speed 0
+    assert np.all(walls.std(0) > 1.0)  # anywhere in their regions, episode by episode
+    start, goal = np.asarray(state.data.qpos[:, :2]), np.asarray(state.info["goal"])
+    for p in (start, goal):
+        d = np.linalg.norm(walls - p[:, None], axis=-1)
+        assert np.mean(d >= inner.config.mover_start_distance - 1e-4) >= 0.99
+    half = inner.mj_model.geom_size[geo.mover_geoms][:, :2]
+    x0, x1, y0, y1 = geo.bounds
+    sp = 0.05
+    grid = np.stack(np.meshgrid(np.arange(x0 + sp / 2, x1, sp), np.arange(y0 + sp / 2, y1, sp),
+                                indexing="ij"), -1)
+    flat = grid.reshape(-1, 2)
+    static = geo.clearance(flat)
+    fits = inner.chassis_half[1] + 0.02  # the chassis' half width and a little
+    t = np.linspace(0.0, 1.0, 200)[:, None]
+    crossed, reachable = [], []
+    for k in range(n):
+        wall_d = np.min([_point_box_distance(flat, walls[k, i], half[i], 0.0)
+                         for i in range(4)], 0)
+        line = start[k] + t * (goal[k] - start[k])
+        crossed.append(min(_point_box_distance(line, walls[k, i], half[i], 0.0).min()
+                           for i in range(4)) <= 0)
+        label, _ = ndimage.label(((static >= fits) & (wall_d >= fits)).reshape(grid.shape[:2]))
+        cell = lambda p: label[int((p[0] - x0) / sp), int((p[1] - y0) / sp)]  # noqa: E731
+        reachable.append(cell(start[k]) > 0 and cell(start[k]) == cell(goal[k]))
+    assert 0.1 <= np.mean(crossed) <= 0.4, np.mean(crossed)
+    assert np.mean(reachable) >= 0.9, np.mean(reachable)

@@ -1,5 +1,5 @@
-"""Writes the scene MJCF files in this folder (office.xml, office_partitioned.xml, canteen.xml,
-maze.xml, maze_forward.xml).
+"""Writes the scene MJCF files in this folder (office.xml, office_partitioned.xml,
+office_walls.xml, canteen.xml, maze.xml, maze_forward.xml).
 
 The scenes are furnished rooms made of many boxes; writing them by hand invites typos, so this
 script lays them out and the XML it writes is committed.
@@ -29,7 +29,8 @@ sys.path.insert(0, str(HERE.parent))
 
 from envs.scenes import (  # noqa: E402  (layout numbers shared with the scene descriptions)
     CANTEEN_LANES, MAZE_BRANCHES, MAZE_COLUMNS, MAZE_FORWARD_BRANCHES, MAZE_FORWARD_ROUTE,
-    MAZE_ROUTE, MAZE_ROWS, OFFICE_PARTITION, WALL_THICKNESS, maze_grid_lines, maze_mover_lanes,
+    MAZE_ROUTE, MAZE_ROWS, OFFICE_PARTITION, OFFICE_WALL_HEIGHT, OFFICE_WALLS, WALL_THICKNESS,
+    maze_grid_lines, maze_mover_lanes,
 )
 
 WALL_HEIGHT = 2.0
@@ -136,14 +137,33 @@ class SceneWriter:
     def movers(self, count: int, radius: float, height: float, start_points) -> None:
         """Mocap capsules (pedestrians / moving obstacles); the env moves them every step."""
         half_len = height / 2 - radius
+        start = self._count.get("mover_body", 0)
         for i in range(count):
             x, y = start_points[i]
             colour = PEDESTRIAN_COLOURS[i % len(PEDESTRIAN_COLOURS)]
+            n = start + i
             self.bodies.append(
-                f'<body name="mover_{i}" mocap="true" pos="{_v(x, y, height / 2)}">'
-                f'<geom name="mover_{i}" type="capsule" size="{_v(radius, half_len)}"'
+                f'<body name="mover_{n}" mocap="true" pos="{_v(x, y, height / 2)}">'
+                f'<geom name="mover_{n}" type="capsule" size="{_v(radius, half_len)}"'
                 f' rgba="{colour}" contype="0" conaffinity="1"/></body>'
             )
+        self._count["mover_body"] = start + count
+
+    def box_movers(self, walls, height: float) -> None:
+        """Mocap boxes standing on the floor, numbered after the movers so far (the env places
+        them, as it moves the movers): `walls` (half length, long axis "x" or "y", region)."""
+        start = self._count.get("mover_body", 0)
+        for i, (half, axis, (x0, x1, y0, y1)) in enumerate(walls):
+            hx, hy = (half, WALL_THICKNESS / 2) if axis == "x" else (WALL_THICKNESS / 2, half)
+            colour = COLOURS["wall_alt" if i % 2 == 0 else "wall"]
+            n = start + i
+            centre = _v((x0 + x1) / 2, (y0 + y1) / 2, height / 2)
+            self.bodies.append(
+                f'<body name="mover_{n}" mocap="true" pos="{centre}">'
+                f'<geom name="mover_{n}" type="box" size="{_v(hx, hy, height / 2)}"'
+                f' rgba="{colour}" contype="0" conaffinity="1"/></body>'
+            )
+        self._count["mover_body"] = start + len(walls)
 
     def xml(self) -> str:
         hx, hy = self.half_x, self.half_y
@@ -202,6 +222,13 @@ def office(name: str = "office", partitioned: bool = False) -> SceneWriter:
 
 def office_partitioned() -> SceneWriter:
     return office("office_partitioned", partitioned=True)
+
+
+def office_walls() -> SceneWriter:
+    """The office plus OFFICE_WALLS: partition walls that the env places anew every episode."""
+    w = office("office_walls")
+    w.box_movers(OFFICE_WALLS, OFFICE_WALL_HEIGHT)
+    return w
 
 
 def canteen() -> SceneWriter:
@@ -285,8 +312,9 @@ def maze_forward() -> SceneWriter:
     return maze("maze_forward", MAZE_FORWARD_ROUTE, MAZE_FORWARD_BRANCHES)
 
 
-SCENES = {"office": office, "office_partitioned": office_partitioned, "canteen": canteen,
-          "maze": maze, "maze_forward": maze_forward}
+SCENES = {"office": office, "office_partitioned": office_partitioned,
+          "office_walls": office_walls, "canteen": canteen, "maze": maze,
+          "maze_forward": maze_forward}
 
 
 def main() -> None:
