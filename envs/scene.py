@@ -155,7 +155,8 @@ class SceneGeometry:
         self.goal_mocap = int(model.body_mocapid[self.goal_body])
         mover_bodies = []
         while True:
-            i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{MOVER_PREFIX}{len(mover_bodies)}")
+            i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY,
+                                  f"{MOVER_PREFIX}{len(mover_bodies)}")
             if i < 0:
                 break
             mover_bodies.append(i)
