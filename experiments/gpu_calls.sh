@@ -111,13 +111,16 @@ canteen)
   ;;
 multiscene)
   # the zero-shot test in both mazes (maze_forward: session 6's variant, nearer the paper's)
-  # TRAIN_S (default 370) of training, then the office/canteen test, the mazes and a GIF, all
+  # TRAIN_S (default 300) of training, then the office/canteen test, the mazes and a GIF, all
   # inside one call's 600 s. The GIF films VIDEO_SCENE (default maze_forward: session 14's
   # agent hit a maze wall within 30-45 steps, and the film shows how; its office GIF is in docs/).
   # TRAIN_SCENES (default office,canteen) picks the training scenes, e.g.
   # office_partitioned,canteen: the office with a wall across its central aisle (session 15)
-  T=${TRAIN_S:-370}
-  train_eirm "--deadline-s $((T + 110)) --maze-deadline-s $((T + 165)) --video-deadline-s $((T + 215))
+  # The maze stage gets 90 s after the training's deadline (session 16: the final test of two
+  # scenes ran 88 s past T, and the maze test then ran out of 55 s while compiling); the whole
+  # call is about T + 250 s, so TRAIN_S=300 inside a `timeout 560`
+  T=${TRAIN_S:-300}
+  train_eirm "--deadline-s $((T + 110)) --maze-deadline-s $((T + 200)) --video-deadline-s $((T + 250))
               --maze-episodes 20 --maze-scenes maze,maze_forward
               --video-scene ${VIDEO_SCENE:-maze_forward}" \
     "--scene ${TRAIN_SCENES:-office,canteen} --eval-episodes 50 --time-limit-s $T"
