@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
 
@@ -27,18 +26,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import envs  # noqa: E402
 from envs.nav_env import mount_position  # noqa: E402
 from envs.noise import add_pixel_noise  # noqa: E402
-
-
-def _timed(fn, *args, repeats):
-    out = fn(*args)
-    jax.block_until_ready(out)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn(*args)
-        jax.block_until_ready(out)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+from experiments.profiling import timed  # noqa: E402
 
 
 def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int, repeats: int,
@@ -69,7 +57,7 @@ def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int,
     t0 = time.perf_counter()
     compiled = roll.lower(state, jax.random.PRNGKey(1)).compile()
     t_compile = time.perf_counter() - t0
-    t_run, (state, _) = _timed(compiled, state, jax.random.PRNGKey(1), repeats=repeats)
+    t_run, (state, _) = timed(compiled, state, jax.random.PRNGKey(1), repeats=repeats)
     method = (camera if xla_noise else env.env.camera.method) if render else None
     row = dict(scene=scene, num_envs=n, render=render, camera=method,
                culled=method == "culled", height=height, width=width,
@@ -90,7 +78,7 @@ def bench(scene: str, n: int, steps: int, render: bool, height: int, width: int,
         def render_steps(data):
             return jax.lax.fori_loop(0, steps, lambda i, acc: acc + frames(data, 0.01 * i), 0.0)
 
-        t_render, _ = _timed(jax.jit(render_steps), state.data, repeats=repeats)
+        t_render, _ = timed(jax.jit(render_steps), state.data, repeats=repeats)
         row["render_share"] = t_render / t_run
     return row
 

@@ -14,16 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from envs import noise  # noqa: E402
+from experiments.profiling import timed  # noqa: E402
 
 STD = 3.0  # EnvConfig.pixel_noise_std's default
 
@@ -42,13 +40,7 @@ def bench(generator: str, n: int, height: int, width: int, repeats: int) -> dict
     fn = jax.jit(jax.vmap(GENERATORS[generator]))
     frames = jax.random.uniform(jax.random.PRNGKey(0), (n, height, width, 3), maxval=255.0)
     keys = jax.random.split(jax.random.PRNGKey(1), n)
-    jax.block_until_ready(fn(keys, frames))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(keys, frames))
-        times.append(time.perf_counter() - t0)
-    t = statistics.median(times)
+    t, _ = timed(fn, keys, frames, repeats=repeats)
     return dict(generator=generator, num_envs=n, height=height, width=width, seconds=t,
                 frames_per_s=n / t, us_per_frame=1e6 * t / n,
                 device=str(jax.devices()[0].device_kind), backend=jax.default_backend())
@@ -86,7 +78,6 @@ def main(argv=None):
         print(f"| {r['height']}x{r['width']} | {r['num_envs']} | {r['generator']} | "
               f"{r['frames_per_s']:,.0f} | {r['us_per_frame']:.1f} | {ratio} |")
     print(f"device: {rows[0]['device']} ({rows[0]['backend']})")
-    return np.asarray([r["frames_per_s"] for r in rows])
 
 
 if __name__ == "__main__":

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
 
@@ -47,16 +46,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import envs  # noqa: E402
 from envs.camera import rotate_yaw  # noqa: E402
 from envs.nav_env import mount_position  # noqa: E402
-
-
-def _timed(fn, *args, repeats):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+from experiments.profiling import timed  # noqa: E402
 
 
 def poses(env, n: int, seed: int = 0):
@@ -154,7 +144,7 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
         t0 = time.perf_counter()
         jax.block_until_ready(fn(p))
         compile_s = time.perf_counter() - t0
-        t = _timed(fn, p, repeats=repeats)
+        t, _ = timed(fn, p, repeats=repeats)
         rows.append(dict(scene=scene, num_envs=n, height=height, width=width, method=name,
                          frames_per_s=n * steps / t, rays_per_s=n * steps * height * width / t,
                          seconds=t, steps=steps, compile_s=compile_s,

@@ -1,9 +1,10 @@
 """Where a jitted program spends its device time: the top ops of one traced call, each named
 back to the source lines it was fused from.
 
-    from experiments.profiling import dump_hlo, profile
+    from experiments.profiling import dump_hlo, profile, timed
     dump_hlo("/tmp/hlo")                      # before the first jax computation of the process
     top, out = profile(fn, args, "/tmp/prof", hlo_dir="/tmp/hlo")
+    seconds, out = timed(fn, *args, repeats=5)  # the median wall time of a call
 
 `profile` traces one call of `fn(*args)` under `jax.profiler` with a Perfetto JSON beside the
 trace, which plain Python reads (no profiler plugin is needed on the device machine). On a GPU
@@ -22,6 +23,22 @@ import gzip
 import json
 import os
 import re
+import statistics
+import time
+
+
+def timed(fn, *args, repeats: int):
+    """(median wall seconds of `repeats` calls of `fn(*args)`, the last call's output), each call
+    waited for on the device, after one untimed warm-up call (the benchmarks' timing)."""
+    import jax
+
+    out = jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
 
 
 def dump_hlo(directory: str) -> None:
