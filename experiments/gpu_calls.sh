@@ -44,6 +44,16 @@ render_row() {
   python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/fr/*.json')) for r in json.load(open(f))], open('$OUT/bench_render.json','w'), indent=1)"
 }
 
+# env steps/s at 4,096 envs, 128 x 160, with the fused camera (its pixel noise in the kernel),
+# the same camera with the noise after it in XLA (before session 16), and the reference camera,
+# into $OUT/bench_env_4096.json, timed out at $1 s; the fusion autotuner off (the rangefinder)
+env_rows() {
+  echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
+  XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout "$1" python \
+    experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
+    --cameras fused,fused_xla_noise,reference --json "$OUT/bench_env_4096.json"
+}
+
 # the deployed step at batch 1, without and with XLA's command buffers (CUDA graphs) for every
 # op; $1 each run's time box (s)
 act_benches() {
@@ -199,10 +209,7 @@ fused)
     JAX_PLATFORMS=cuda timeout 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py \
       -k "not lowers"
     render_row camera
-    echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
-      experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
-      --cameras fused,fused_xla_noise,reference --json "$OUT/bench_env_4096.json"
+    env_rows 120
     echo "== bench_act"; timeout 75 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32,bfloat16 --profile /tmp/actprof --json "$OUT/bench_act.json"
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
@@ -217,10 +224,7 @@ fused_rows)
   {
     render_row camera_fused 90
     render_row camera 60
-    echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 150 python \
-      experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
-      --cameras fused,fused_xla_noise,reference --json "$OUT/bench_env_4096.json"
+    env_rows 150
     echo "== bench_noise"; timeout 40 python experiments/bench_noise.py --num-envs 1024,4096 \
       --sizes 128x160 --json "$OUT/bench_noise.json"
     echo "== the fused camera's uint8 frames and env observations on the GPU (compiled)"
