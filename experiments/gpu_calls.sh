@@ -9,6 +9,8 @@
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh camera_env   # issue 12: the cameras and the env at 4,096 envs
+#     bash experiments/gpu_calls.sh learner_sweep  # issue 12: the learner over batch and seeds, profiled, act
+#     bash experiments/gpu_calls.sh camera_sweep   # issue 12: camera and env step against envs, H100 rows
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
 #     bash experiments/gpu_calls.sh scaling      # issue 12: env steps/s and frames/s against envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
@@ -52,6 +54,15 @@ env_rows() {
   XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout "$1" python \
     experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
     --cameras fused,fused_xla_noise,reference --json "$OUT/bench_env_4096.json"
+}
+
+# the learner's rows at the paper's networks and 128 x 160, bfloat16 (the GPU preset's encoder),
+# 64 envs and 64 updates per iteration: $1 its time box (s), $2 the script, $3 batch sizes,
+# $4 seeds (vmapped), $5 the JSON under $OUT, $6.. more flags
+train_rows() {
+  local box=$1 script=$2 batch=$3 seeds=$4 json=$5; shift 5
+  timeout "$box" python "$script" --algos eirm --num-envs 64 --iterations 2 --chunks 2 \
+    --batch-size "$batch" --seeds "$seeds" --encoder-dtype bfloat16 --json "$OUT/$json" "$@"
 }
 
 # the deployed step at batch 1, without and with XLA's command buffers (CUDA graphs) for every
@@ -248,6 +259,43 @@ scaling)
       --steps 20 --cameras fused --json "$OUT/bench_env_scaling.json"
   } > "$OUT/log.txt" 2>&1
   ;;
+learner_sweep)
+  # issue 12 items 3-4 in one call of about 8 minutes: gradient samples/s over batch 32, 256
+  # and 1,024 with 1 and 3 seeds vmapped (each row saved as it is timed), one profiled chunk at
+  # batch 256 (its top kernels named back to source lines in log.txt), then the deployed step
+  {
+    echo "== bench_train, batch 32,256,1024 x seeds 1,3"
+    train_rows 330 experiments/bench_train.py 32,256,1024 1,3 bench_train_sweep.json
+    echo "== bench_train, batch 256, one seed, profiled"
+    train_rows 110 experiments/bench_train.py 256 1 bench_train_profile.json --profile /tmp/prof
+    echo "== bench_act"; timeout 60 python experiments/bench_act.py --algos eirm \
+      --encoder-dtype float32 --json "$OUT/bench_act.json"
+  } > "$OUT/log.txt" 2>&1
+  ;;
+camera_sweep)
+  # issue 12 items 1, 2 and 5 in one call of about 8 minutes: the fused camera against envs and
+  # sizes, the reference caster at 4,096 envs (the ratio's baseline), the env step against envs
+  # with the fused camera, the three env paths at 4,096 envs, the in-kernel noise's tests
+  # compiled by Triton; the fusion autotuner off (as for `fused`)
+  {
+    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
+    echo "== bench_render 1024,4096,8192 x 128x160,64x80, fused"; timeout 150 python \
+      experiments/bench_render.py --scenes office --num-envs 1024,4096,8192 \
+      --sizes 128x160,64x80 --mjx-ray-max-envs 0 --only camera_fused \
+      --json "$OUT/bench_render_scaling.json"
+    render_row camera 60
+    echo "== bench_render 1024, vmap(mjx.ray) over the same rays and geoms"; timeout 60 python \
+      experiments/bench_render.py --scenes office --num-envs 1024 --sizes 128x160 \
+      --mjx-ray-max-envs 1024 --only mjx.ray --json "$OUT/bench_render_mjx_ray.json"
+    echo "== bench_env 256,1024,4096,8192, fused"; timeout 130 python \
+      experiments/bench_env.py --scene office --num-envs 256,1024,4096,8192 \
+      --steps 20 --cameras fused --json "$OUT/bench_env_scaling.json"
+    env_rows 100
+    echo "== the fused camera's uint8 frames and env observations on the GPU (compiled)"
+    JAX_PLATFORMS=cuda timeout 90 python -m pytest -o addopts="" -q -x \
+      tests/test_fused_camera.py -k "block_sizes or env_observations"
+  } > "$OUT/log.txt" 2>&1
+  ;;
 learner)
   # issue 12 item 3: gradient samples/s at the paper's networks and 128 x 160, bfloat16 (the GPU
   # preset's encoder), batch 256 with 1 and 3 seeds vmapped (profiled), batch 1,024 with one;
@@ -256,11 +304,6 @@ learner)
   # | tar -x -C .old`, then give .old/experiments/bench_train.py today's `_flops` and
   # `update_flops`: its FLOP count crashed on jax 0.11's CUDA backend, session 14); then the
   # deployed step
-  train_rows() {  # $1 its time box (s), $2 the script, $3 batch sizes, $4 seeds, $5 the JSON, $6.. more
-    local box=$1 script=$2 batch=$3 seeds=$4 json=$5; shift 5
-    timeout "$box" python "$script" --algos eirm --num-envs 64 --iterations 2 --chunks 2 \
-      --batch-size "$batch" --seeds "$seeds" --encoder-dtype bfloat16 --json "$OUT/$json" "$@"
-  }
   {
     echo "== bench_train, batch 256"; train_rows 100 experiments/bench_train.py 256 1 \
       bench_train.json --profile /tmp/prof
@@ -288,7 +331,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
+  echo "usage: $0 learner_sweep|camera_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
