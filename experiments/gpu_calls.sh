@@ -279,20 +279,20 @@ camera_sweep)
   # compiled by Triton; the fusion autotuner off (as for `fused`)
   {
     export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
-    echo "== bench_render 1024,4096,8192 x 128x160,64x80, fused"; timeout 150 python \
+    echo "== bench_render 1024,4096,8192 x 128x160,64x80, fused"; timeout 130 python \
       experiments/bench_render.py --scenes office --num-envs 1024,4096,8192 \
       --sizes 128x160,64x80 --mjx-ray-max-envs 0 --only camera_fused \
       --json "$OUT/bench_render_scaling.json"
-    render_row camera 60
-    echo "== bench_render 1024, vmap(mjx.ray) over the same rays and geoms"; timeout 60 python \
+    render_row camera 50
+    echo "== bench_render 1024, vmap(mjx.ray) over the same rays and geoms"; timeout 50 python \
       experiments/bench_render.py --scenes office --num-envs 1024 --sizes 128x160 \
       --mjx-ray-max-envs 1024 --only mjx.ray --json "$OUT/bench_render_mjx_ray.json"
-    echo "== bench_env 256,1024,4096,8192, fused"; timeout 130 python \
+    echo "== bench_env 256,1024,4096,8192, fused"; timeout 120 python \
       experiments/bench_env.py --scene office --num-envs 256,1024,4096,8192 \
       --steps 20 --cameras fused --json "$OUT/bench_env_scaling.json"
-    env_rows 100
+    env_rows 90
     echo "== the fused camera's uint8 frames and env observations on the GPU (compiled)"
-    JAX_PLATFORMS=cuda timeout 90 python -m pytest -o addopts="" -q -x \
+    JAX_PLATFORMS=cuda timeout 80 python -m pytest -o addopts="" -q -x \
       tests/test_fused_camera.py -k "block_sizes or env_observations"
   } > "$OUT/log.txt" 2>&1
   ;;
