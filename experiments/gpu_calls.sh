@@ -269,7 +269,7 @@ learner_sweep)
     echo "== bench_train, batch 256, one seed, profiled"
     train_rows 110 experiments/bench_train.py 256 1 bench_train_profile.json --profile /tmp/prof
     echo "== bench_act"; timeout 60 python experiments/bench_act.py --algos eirm \
-      --encoder-dtype float32 --json "$OUT/bench_act.json"
+      --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 camera_sweep)
