@@ -207,8 +207,11 @@ def draw(env, state, ax_map, ax_cam, trail=None, robot_label="robot (start)") ->
         Line2D([], [], ls="", marker="o", mfc="none", color="tab:blue", label=robot_label),
         Line2D([], [], ls="", marker="*", ms=9, color="red", label="goal (green post)"),
     ]
-    if env.spec.movers:
+    walking = [m.speed_range[1] > 0 for m in env.spec.movers]
+    if any(walking):
         handles.append(Line2D([], [], ls=":", color="0.4", label="pedestrian lanes"))
+    if not all(walking):  # movers of speed 0: office_walls's partitions, placed per episode
+        handles.append(Line2D([], [], ls=":", color="0.4", label="wall placement regions"))
     if trail is not None:
         handles.append(Line2D([], [], color="tab:green", label="noisy position"))
     # outside the map, to its right: never under a marker
