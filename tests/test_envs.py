@@ -400,3 +400,23 @@ def test_office_walls_moves_its_partitions_every_episode_and_keeps_the_goal_reac
         reachable.append(cell(start[k]) > 0 and cell(start[k]) == cell(goal[k]))
     assert 0.1 <= np.mean(crossed) <= 0.4, np.mean(crossed)
     assert np.mean(reachable) >= 0.9, np.mean(reachable)
+
+
+def test_dense_walls_experiment_registers_its_office_and_refuses_bad_sizes():
+    """experiments/dense_walls.py (issue 11's experiment): the office with N partition walls of
+    a chosen height, registered in the process; bad --walls / --height are refused by name."""
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+    import dense_walls
+
+    name = dense_walls.register(8, 2.0)
+    env = envs.make(name, render=False)
+    heights = env.mj_model.geom_size[env.geometry.mover_geoms][:, 2] * 2
+    assert name == "office_walls8" and len(env.geometry.mover_geoms) == 8
+    np.testing.assert_allclose(heights, 2.0)
+    assert not env.spec.dynamic
+    for bad, flag in (((6, 2.0), "--walls 6"), ((8, 5.0), "--height 5.0")):
+        with pytest.raises(SystemExit, match=flag):
+            dense_walls.register(*bad)

@@ -1,0 +1,90 @@
+"""An experiment for issue 11's maze zero-shot: the office with more and taller partition walls
+placed anew every episode, registered in this process only (no committed scene, so the test
+suite and every table stay as they are).
+
+    python experiments/dense_walls.py train --walls 8 --height 2.0 -- \
+        --scene office_walls8,canteen --total-steps 150000 --out /tmp/walls8
+    python experiments/dense_walls.py evaluate --walls 8 --height 2.0 -- --run /tmp/walls8 \
+        --scenes office,maze,maze_forward --episodes 20
+
+`office_walls` (the registered scene) has four walls of 1.5 m: two 2 m along x, two 1.5 m along
+y. Here `--walls` N (a multiple of 4) repeats that set N / 4 times and `--height` sets their
+height (2.0 m is the maze's wall height). The scene is named `office_walls<N>`; a run trained
+on it is evaluated by this script, which registers the same scene first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+
+def _generator():
+    """xml/generate.py as a module (its folder is not a package)."""
+    import importlib.util
+
+    if "xml_generate" not in sys.modules:
+        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "xml", "generate.py")
+        spec = importlib.util.spec_from_file_location("xml_generate", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["xml_generate"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["xml_generate"]
+
+
+def register(walls: int, height: float) -> str:
+    """Writes the scene's MJCF beside a copy of ugv.xml and registers it; returns its name."""
+    import envs
+    from envs.scene import MoverSpec, SceneSpec, xml_dir
+    from envs.scenes import OFFICE_WALLS
+
+    office = _generator().office
+
+    if walls <= 0 or walls % len(OFFICE_WALLS):
+        raise SystemExit(f"--walls {walls}: a positive multiple of {len(OFFICE_WALLS)} is allowed")
+    if not 0.3 <= height <= 3.0:
+        raise SystemExit(f"--height {height}: 0.3 to 3.0 m is allowed")
+    layout = OFFICE_WALLS * (walls // len(OFFICE_WALLS))
+    name = f"office_walls{walls}"
+    folder = tempfile.mkdtemp(prefix=f"{name}_")
+    shutil.copy(xml_dir() / "ugv.xml", folder)
+    writer = office(name)
+    writer.box_movers(layout, height)
+    path = os.path.join(folder, f"{name}.xml")
+    with open(path, "w") as f:
+        f.write(writer.xml())
+    envs.register(SceneSpec(
+        name=name, xml=path,
+        description=f"static office, experiment: {walls} partition walls of {height:g} m "
+                    "placed anew every episode",
+        movers=tuple(MoverSpec(lane=region, axis="free", speed_range=(0.0, 0.0))
+                     for _, _, region in layout)), overwrite=True)
+    return name
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    rest = argv[argv.index("--") + 1:] if "--" in argv else []
+    own = argv[:argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("command", choices=("train", "evaluate"))
+    p.add_argument("--walls", type=int, default=8)
+    p.add_argument("--height", type=float, default=2.0)
+    args = p.parse_args(own)
+    register(args.walls, args.height)
+    if args.command == "train":
+        from eirm_jax.train import main as train
+
+        return train(rest)
+    from eirm_jax.evaluate import main as evaluate
+
+    return evaluate(rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
