@@ -405,11 +405,7 @@ def test_office_walls_moves_its_partitions_every_episode_and_keeps_the_goal_reac
 def test_dense_walls_experiment_registers_its_office_and_refuses_bad_sizes():
     """experiments/dense_walls.py (issue 11's experiment): the office with N partition walls of
     a chosen height, registered in the process; bad --walls / --height are refused by name."""
-    import pathlib
-    import sys
-
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
-    import dense_walls
+    from experiments import dense_walls
 
     name = dense_walls.register(8, 2.0)
     env = envs.make(name, render=False)
