@@ -260,15 +260,24 @@ scaling)
   } > "$OUT/log.txt" 2>&1
   ;;
 learner_sweep)
-  # issue 12 items 3-4 in one call of about 8 minutes: gradient samples/s over batch 32, 256
-  # and 1,024 with 1 and 3 seeds vmapped (each row saved as it is timed), one profiled chunk at
-  # batch 256 (its top kernels named back to source lines in log.txt), then the deployed step
+  # issue 12's pending H100 rows in one call of about 9 minutes, most wanted first: the fused
+  # camera at 4,096 and 8,192 envs and the reference caster at 4,096 (the ratio's baseline), the
+  # env step at 4,096 envs with each camera path (the fusion autotuner off for these, as for
+  # `fused`); then the learner over batch 32 and 1,024 with 1 and 3 seeds vmapped (each row
+  # saved as it is timed), one profiled chunk at batch 256 (its top kernels named back to
+  # source lines in log.txt), and the deployed step, profiled. `camera_sweep` has the rest.
   {
-    echo "== bench_train, batch 32,256,1024 x seeds 1,3"
-    train_rows 330 experiments/bench_train.py 32,256,1024 1,3 bench_train_sweep.json
+    echo "== bench_render 4096,8192, fused"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 70 python \
+      experiments/bench_render.py --scenes office --num-envs 4096,8192 --sizes 128x160 \
+      --mjx-ray-max-envs 0 --only camera_fused --json "$OUT/bench_render_fused.json"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false render_row camera 45
+    env_rows 85
+    echo "== bench_train, batch 32,1024 x seeds 1,3"
+    train_rows 200 experiments/bench_train.py 32,1024 1,3 bench_train_sweep.json
     echo "== bench_train, batch 256, one seed, profiled"
-    train_rows 110 experiments/bench_train.py 256 1 bench_train_profile.json --profile /tmp/prof
-    echo "== bench_act"; timeout 60 python experiments/bench_act.py --algos eirm \
+    train_rows 90 experiments/bench_train.py 256 1 bench_train_profile.json --profile /tmp/prof
+    echo "== bench_act"; timeout 50 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
