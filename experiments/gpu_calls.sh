@@ -281,6 +281,23 @@ learner_sweep)
       --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
+short12)
+  # `learner_sweep` cut to about 6 minutes for a nearly spent device budget: the fused and the
+  # reference camera at 4,096 envs, the env step's three paths, the learner at batch 32 with 1
+  # and 3 seeds, the deployed step profiled
+  {
+    echo "== bench_render 4096, fused"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 60 python \
+      experiments/bench_render.py --scenes office --num-envs 4096 --sizes 128x160 \
+      --mjx-ray-max-envs 0 --only camera_fused --json "$OUT/bench_render_fused.json"
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false render_row camera 40
+    env_rows 80
+    echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
+      --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
+    echo "== bench_train, batch 32 x seeds 1,3"
+    train_rows 110 experiments/bench_train.py 32 1,3 bench_train_b32.json
+  } > "$OUT/log.txt" 2>&1
+  ;;
 camera_sweep)
   # issue 12 items 1, 2 and 5 in one call of about 8 minutes: the fused camera against envs and
   # sizes, the reference caster at 4,096 envs (the ratio's baseline), the env step against envs
@@ -340,7 +357,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 learner_sweep|camera_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
+  echo "usage: $0 learner_sweep|short12|camera_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
