@@ -113,13 +113,19 @@ OFFICE_PARTITIONED = SceneSpec(
                 "central aisle",
 )
 
+def wall_movers(walls) -> tuple[MoverSpec, ...]:
+    """Movers of speed 0 for partition walls (half length, axis, region), as in OFFICE_WALLS:
+    each stands where its episode put it, somewhere in its region."""
+    return tuple(MoverSpec(lane=region, axis="free", speed_range=(0.0, 0.0))
+                 for _, _, region in walls)
+
+
 OFFICE_WALLS_SCENE = SceneSpec(
     name="office_walls",
     xml="office_walls.xml",
     description="static office, variant: the office with four partition walls placed anew "
                 "every episode",
-    movers=tuple(MoverSpec(lane=region, axis="free", speed_range=(0.0, 0.0))
-                 for _, _, region in OFFICE_WALLS),
+    movers=wall_movers(OFFICE_WALLS),
 )
 
 CANTEEN = SceneSpec(

@@ -40,10 +40,8 @@ def _generator():
 def register(walls: int, height: float) -> str:
     """Writes the scene's MJCF beside a copy of ugv.xml and registers it; returns its name."""
     import envs
-    from envs.scene import MoverSpec, SceneSpec, xml_dir
-    from envs.scenes import OFFICE_WALLS
-
-    office = _generator().office
+    from envs.scene import SceneSpec, xml_dir
+    from envs.scenes import OFFICE_WALLS, wall_movers
 
     if walls <= 0 or walls % len(OFFICE_WALLS):
         raise SystemExit(f"--walls {walls}: a positive multiple of {len(OFFICE_WALLS)} is allowed")
@@ -53,8 +51,7 @@ def register(walls: int, height: float) -> str:
     name = f"office_walls{walls}"
     folder = tempfile.mkdtemp(prefix=f"{name}_")
     shutil.copy(xml_dir() / "ugv.xml", folder)
-    writer = office(name)
-    writer.box_movers(layout, height)
+    writer = _generator().office_walls(name, layout, height)
     path = os.path.join(folder, f"{name}.xml")
     with open(path, "w") as f:
         f.write(writer.xml())
@@ -62,8 +59,7 @@ def register(walls: int, height: float) -> str:
         name=name, xml=path,
         description=f"static office, experiment: {walls} partition walls of {height:g} m "
                     "placed anew every episode",
-        movers=tuple(MoverSpec(lane=region, axis="free", speed_range=(0.0, 0.0))
-                     for _, _, region in layout)), overwrite=True)
+        movers=wall_movers(layout)), overwrite=True)
     return name
 
 

@@ -9,8 +9,9 @@
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh camera_env   # issue 12: the cameras and the env at 4,096 envs
-#     bash experiments/gpu_calls.sh learner_sweep  # issue 12: the learner over batch and seeds, profiled, act
-#     bash experiments/gpu_calls.sh camera_sweep   # issue 12: camera and env step against envs, H100 rows
+#     bash experiments/gpu_calls.sh learner_sweep  # issue 12: cameras, env step, learner sweep, profiles
+#     bash experiments/gpu_calls.sh short12        # issue 12: learner_sweep cut to about 6 minutes
+#     bash experiments/gpu_calls.sh camera_sweep   # issue 12: camera and env step against envs
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
 #     bash experiments/gpu_calls.sh scaling      # issue 12: env steps/s and frames/s against envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
@@ -286,11 +287,10 @@ short12)
   # reference camera at 4,096 envs, the env step's three paths, the learner at batch 32 with 1
   # and 3 seeds, the deployed step profiled
   {
-    echo "== bench_render 4096, fused"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 60 python \
-      experiments/bench_render.py --scenes office --num-envs 4096 --sizes 128x160 \
-      --mjx-ray-max-envs 0 --only camera_fused --json "$OUT/bench_render_fused.json"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false render_row camera 40
+    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
+    render_row camera_fused 60  # both cameras' rows merged into bench_render.json
+    render_row camera 40
+    unset XLA_FLAGS
     env_rows 80
     echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"

@@ -224,10 +224,12 @@ def office_partitioned() -> SceneWriter:
     return office("office_partitioned", partitioned=True)
 
 
-def office_walls() -> SceneWriter:
-    """The office plus OFFICE_WALLS: partition walls that the env places anew every episode."""
-    w = office("office_walls")
-    w.box_movers(OFFICE_WALLS, OFFICE_WALL_HEIGHT)
+def office_walls(name: str = "office_walls", walls=OFFICE_WALLS,
+                 height: float = OFFICE_WALL_HEIGHT) -> SceneWriter:
+    """The office plus `walls` (default OFFICE_WALLS) of `height`: partition walls that the env
+    places anew every episode."""
+    w = office(name)
+    w.box_movers(walls, height)
     return w
 
 
