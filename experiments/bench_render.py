@@ -63,8 +63,8 @@ METHODS = ("camera", "caster", "camera_culled", "culled_caster", "culled_caster_
 
 def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
           mjx_ray: bool, only=None, profile_dir=None) -> list[dict]:
-    """Rows of every method (or of `only`, one method name) for one scene, size and env count;
-    "vs_camera" is set where the reference camera's row is among them."""
+    """Rows of every method (or of `only`, a tuple of method names) for one scene, size and env
+    count; "vs_camera" is set where the reference camera's row is among them."""
     from mujoco import mjx
 
     env = envs.make(scene, image_height=height, image_width=width, camera_method="reference")
@@ -119,8 +119,8 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
                               ("camera_fused_b512", 512, True), ("camera_fused_b1024", 1024, True),
                               ("camera_fused_b4096", 4096, True),
                               ("camera_fused_brute", 256, False)):
-        if name != (only or "camera_fused"):
-            continue  # the variants are timed one at a time (--only, --isolate-s)
+        if name not in (only or ("camera_fused",)):
+            continue  # the variants are timed when asked for (--methods, --isolate-s)
         fused = FisheyeCamera(env.mj_model, cam.caster.geom_ids, height, width, cam.fov_deg,
                               method="fused", fused_block=block, fused_cull=cull)
         methods[name] = (lambda f: lambda pos, yaw: f.render(xpos, xmat, pos, yaw))(fused)
@@ -134,10 +134,11 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
             return jnp.where(dist >= 0, dist, 0.0)
         methods["mjx.ray"] = ray_frame
     if only is not None:
-        if only not in methods:
-            raise SystemExit(f"method {only!r} is not available here (available: "
+        missing = [m for m in only if m not in methods]
+        if missing:
+            raise SystemExit(f"method {missing[0]!r} is not available here (available: "
                              f"{', '.join(methods)})")
-        methods = {only: methods[only]}
+        methods = {m: methods[m] for m in only}
     rows = []
     for name, frame in methods.items():
         fn = over_frames(frame)
@@ -179,7 +180,7 @@ def _isolated(args, scene, size, n, limit_s) -> list[dict]:
 
     h, w = (int(v) for v in size.split("x"))
     rows = []
-    for method in METHODS:
+    for method in args.methods or METHODS:
         if method == "mjx.ray" and n > args.mjx_ray_max_envs:
             continue
         if method.startswith(("camera_culled", "culled_caster")) and h * w < _min_culled_rays():
@@ -216,6 +217,21 @@ def _min_culled_rays() -> int:
     return CulledCaster.MIN_RAYS
 
 
+def _methods(text, only):
+    """The methods of --methods (or of --only, one name: the child processes' flag) as a tuple,
+    None for the default set; an unknown name exits with the allowed ones."""
+    if only is not None:
+        return (only,)
+    if text is None:
+        return None
+    names = tuple(m for m in text.split(",") if m)
+    bad = [m for m in names if m not in METHODS]
+    if bad or not names:
+        raise SystemExit(f"--methods={text!r} is invalid; allowed: a comma-separated list of "
+                         f"{', '.join(METHODS)}")
+    return names
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default="office,canteen,maze")
@@ -230,8 +246,12 @@ def main(argv=None):
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="also trace one timed call per method under DIR and print its top "
                          "device ops with the source lines they were fused from")
+    ap.add_argument("--methods", default=None, metavar="M1,M2",
+                    help="time only these methods (comma-separated; default: all but the fused "
+                         f"camera's variants); allowed: {', '.join(METHODS)}")
     ap.add_argument("--only", default=None, choices=METHODS, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    args.methods = _methods(args.methods, args.only)
     if args.profile and not args.isolate_s:  # before the first computation of this process
         from experiments.profiling import dump_hlo
 
@@ -245,7 +265,7 @@ def main(argv=None):
                     rows.extend(_isolated(args, scene, size, n, args.isolate_s))
                 else:
                     for r in bench(scene, n, h, w, args.steps, args.repeats,
-                                   n <= args.mjx_ray_max_envs, args.only, args.profile):
+                                   n <= args.mjx_ray_max_envs, args.methods, args.profile):
                         rows.append(r)
                         print(json.dumps(r), flush=True)
                 if args.json:

@@ -12,6 +12,7 @@
 #     bash experiments/gpu_calls.sh learner_sweep  # issue 12: cameras, env step, learner sweep, profiles
 #     bash experiments/gpu_calls.sh short12        # issue 12: learner_sweep cut to about 6 minutes
 #     bash experiments/gpu_calls.sh camera_sweep   # issue 12: camera and env step against envs
+#     bash experiments/gpu_calls.sh scenes_sweep   # issue 12: the three cameras on every scene
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
 #     bash experiments/gpu_calls.sh scaling      # issue 12: env steps/s and frames/s against envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
@@ -320,6 +321,23 @@ camera_sweep)
     echo "== the fused camera's uint8 frames and env observations on the GPU (compiled)"
     JAX_PLATFORMS=cuda timeout 80 python -m pytest -o addopts="" -q -x \
       tests/test_fused_camera.py -k "block_sizes or env_observations"
+  } > "$OUT/log.txt" 2>&1
+  ;;
+scenes_sweep)
+  # issue 12 item 1 on every registered scene, about 8 minutes: per scene, one process (80-s
+  # box) timing the fused camera, the reference camera and vmap(mjx.ray) (mjx.ray at 1,024 envs
+  # only) at 1,024 / 4,096 / 8,192 envs and 128 x 160 / 64 x 80, side by side with the ratios;
+  # the rows of every scene merged into $OUT/bench_render_scenes.json after each; the fusion
+  # autotuner off (as for `fused`)
+  {
+    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
+    mkdir -p /tmp/sc
+    for scene in office canteen maze maze_forward office_walls office_partitioned; do
+      echo "== bench_render $scene"; timeout 80 python experiments/bench_render.py \
+        --scenes $scene --num-envs 1024,4096,8192 --sizes 128x160,64x80 --mjx-ray-max-envs 1024 \
+        --methods camera,camera_fused,mjx.ray --json "/tmp/sc/$scene.json"
+      python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/sc/*.json')) for r in json.load(open(f))], open('$OUT/bench_render_scenes.json','w'), indent=1)"
+    done
   } > "$OUT/log.txt" 2>&1
   ;;
 learner)

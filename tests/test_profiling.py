@@ -83,3 +83,20 @@ def test_bench_train_reads_every_cost_analysis_form_and_none():
     assert _flops([{"flops": 5}]) == 5.0
     for unknown in (None, [], {}, {"flops": -1.0}, [None]):
         assert _flops(unknown) is None, unknown
+
+
+def test_bench_render_methods_flag_keeps_the_order_and_refuses_unknown_names():
+    """`bench_render.py --methods` times the named methods in the order given (a scenes sweep
+    of three cameras side by side); --only (a child process's flag) is one name; an unknown or
+    empty list exits with a message naming the value and the allowed methods."""
+    import pytest
+
+    from experiments.bench_render import METHODS, _methods
+
+    assert _methods(None, None) is None
+    assert _methods("mjx.ray,camera,camera_fused", None) == ("mjx.ray", "camera", "camera_fused")
+    assert _methods("camera,mjx.ray", "camera_fused") == ("camera_fused",)
+    for bad in ("camera,fisheye", ","):
+        with pytest.raises(SystemExit, match="--methods=.*invalid; allowed: .*camera_fused_brute"):
+            _methods(bad, None)
+    assert set(_methods(",".join(METHODS), None)) == set(METHODS)
