@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import json
 import math
 from typing import Any, Optional
@@ -667,6 +668,8 @@ def build(trainer, seeds, devices: Optional[int] = None):
     multi = len(seeds) > 1
     init_fn = jax.vmap(trainer.init) if multi else trainer.init
     chunk_fn = jax.vmap(trainer.chunk) if multi else trainer.chunk
+    if n > 1:  # traced in the mesh, so that the fused camera renders each device's own envs
+        init_fn, chunk_fn = _in_mesh(init_fn, mesh), _in_mesh(chunk_fn, mesh)
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
     keys = keys if multi else keys[0]
     specs = trainer.partition_specs(jax.eval_shape(init_fn, keys), seed_axis=multi)
@@ -676,6 +679,15 @@ def build(trainer, seeds, devices: Optional[int] = None):
     chunk = jax.jit(chunk_fn, in_shardings=(shardings,), out_shardings=(shardings, replicated),
                     donate_argnums=0)
     return init, chunk, keys, mesh
+
+
+def _in_mesh(fn, mesh):
+    """`fn` traced inside `mesh`'s abstract mesh (what `envs.fused_camera.sharded` reads)."""
+    @functools.wraps(fn)
+    def traced(*args):
+        with jax.sharding.use_abstract_mesh(mesh.abstract_mesh):
+            return fn(*args)
+    return traced
 
 
 RUN_ONLY_FIELDS = frozenset({

@@ -80,6 +80,36 @@ def unsupported(model: mujoco.MjModel, geom_ids) -> str | None:
     return None
 
 
+def sharded(call):
+    """`call` (a per-frame kernel: arrays in, a tuple of arrays out) such that, under `vmap` over
+    frames, the batched kernel runs on each device's own frames when the trace is inside an
+    abstract mesh with a "data" axis of several devices (`jax.sharding.use_abstract_mesh`, as
+    `eirm_jax.trainer.build` traces a multi-device program) and the frame count divides by it:
+    `shard_map` over that axis, every batched argument split, the others replicated. Without
+    it jit's partitioner, which has no rule for a Pallas custom call, would gather every env's
+    inputs onto every device and render all the frames there. Outside such a mesh (one device,
+    the tests, evaluation) it is the plain `vmap` of the kernel."""
+    from jax.custom_batching import custom_vmap
+    from jax.sharding import PartitionSpec
+
+    fn = custom_vmap(lambda *args: call(*args))
+
+    @fn.def_vmap
+    def _batched(axis_size, in_batched, *args):
+        run = jax.vmap(call, in_axes=[0 if b else None for b in in_batched])
+        mesh = jax.sharding.get_abstract_mesh()
+        devices = 1 if mesh.empty else dict(mesh.shape).get("data", 1)
+        if devices > 1 and axis_size % devices == 0:
+            run = jax.shard_map(  # check_vma off: pallas_call's outputs name no axes
+                run, mesh=mesh, out_specs=PartitionSpec("data"), check_vma=False,
+                in_specs=tuple(PartitionSpec("data") if b else PartitionSpec()
+                               for b in in_batched))
+        out = run(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return fn
+
+
 class FusedCamera:
     """Renders frames of R rays (fixed camera-frame directions) as one Pallas kernel.
 
@@ -171,6 +201,7 @@ class FusedCamera:
             d = np.concatenate([d, np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (pad, 1))])
             self._pixel_index = np.arange(d.shape[0], dtype=np.int32)
         self._calls = {}
+        self._sharded = {}
         self._dirs = d  # (R + pad, 3) camera frame, in the kernel's order
         nblocks = d.shape[0] // self.block
         # every geom but the planes is culled; bit n of a block's mask is the n-th of them in
@@ -407,8 +438,14 @@ class FusedCamera:
             return x[jnp.asarray(self._inverse)]
         return x[:self.num_rays]
 
+    def _invoke(self, variant, *args):
+        """The kernel of `variant` on `args`, split over the devices under `vmap` (`sharded`)."""
+        if variant not in self._sharded:
+            self._sharded[variant] = sharded(self._call(variant))
+        return self._sharded[variant](*args)
+
     def _run(self, with_hits, xpos, xmat, position, yaw):
-        outs = self._call(("colours", with_hits))(*self._args(xpos, xmat, position, yaw))
+        outs = self._invoke(("colours", with_hits), *self._args(xpos, xmat, position, yaw))
         return [self._pixel_order(x) for x in outs]
 
     def render(self, xpos, xmat, position, yaw) -> jax.Array:
@@ -433,5 +470,5 @@ class FusedCamera:
             raise ValueError(f"noise_std={noise_std!r} is invalid; allowed: >= 0")
         args = self._args(xpos, xmat, position, yaw)
         args += [noise_lib.pixel_noise_key(rng), jnp.asarray(self._pixel_index)]
-        packed = self._pixel_order(self._call(("uint8", float(noise_std)))(*args)[0])
+        packed = self._pixel_order(self._invoke(("uint8", float(noise_std)), *args)[0])
         return jax.lax.bitcast_convert_type(packed, jnp.uint8)[:, :3]
