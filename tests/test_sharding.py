@@ -88,7 +88,8 @@ pos = jnp.asarray(np.column_stack([pts, np.full(4, 0.3)]), jnp.float32)
 yaw = jnp.asarray(rng.uniform(-np.pi, np.pi, 4), jnp.float32)
 keys = jax.random.split(jax.random.PRNGKey(1), 4)
 def frames(pos, yaw, keys):
-    return jax.vmap(lambda p, y, k: env.camera.observe(data.geom_xpos, data.geom_xmat, p, y, k, 3.0))(pos, yaw, keys)
+    observe = lambda p, y, k: env.camera.observe(data.geom_xpos, data.geom_xmat, p, y, k, 3.0)
+    return jax.vmap(observe)(pos, yaw, keys)
 one = np.asarray(jax.jit(frames)(pos, yaw, keys))
 sh = NamedSharding(mesh, P("data"))
 out = jax.jit(_in_mesh(frames, mesh), in_shardings=(sh, sh, sh), out_shardings=sh)(
