@@ -3,8 +3,10 @@
 Each mover walks in a straight line at a speed drawn per episode from its `speed_range`
 (U(0.5, 1.5) m/s for the canteen's pedestrians, paper Sec. III-A) and reflects off the edges of
 its lane rectangle, the way a person turns at a wall. A mover of speed range (0, 0) stands where
-its episode put it: `office_walls`'s partition walls, placed anew every episode. Pure and
-jittable; the env writes the positions into the mocap bodies before every physics step.
+its episode put it: `office_walls`'s partition walls, placed anew every episode. A mover with a
+`yield_distance` (the canteen's pedestrians) stops for a control period while the robot stands
+in its way, as a person stops for a robot, and walks on at its speed once the way is clear.
+Pure and jittable; the env writes the positions into the mocap bodies before every physics step.
 """
 
 from __future__ import annotations
@@ -28,8 +30,12 @@ class MoverState:
 class Movers:
     """The moving obstacles of one scene."""
 
-    def __init__(self, specs: tuple[MoverSpec, ...]):
+    def __init__(self, specs: tuple[MoverSpec, ...], reach=0.0):
+        """`reach` (scalar or (M,)): how close across its heading (m) the robot's centre must
+        be to a mover's path for it to stop: the robot's and the mover's radii together."""
         self.count = len(specs)
+        self.yield_distance = np.array([s.yield_distance for s in specs], np.float32)
+        self.reach = np.broadcast_to(np.asarray(reach, np.float32), (self.count,)).copy()
         lanes = np.array([s.lane for s in specs], np.float32).reshape(-1, 4)
         self.lo = np.stack([lanes[:, 0], lanes[:, 2]], -1)  # (M, 2)
         self.hi = np.stack([lanes[:, 1], lanes[:, 3]], -1)
@@ -57,9 +63,25 @@ class Movers:
                       jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1)))
         return MoverState(position=position, velocity=heading * speed[:, None])
 
-    def advance(self, state: MoverState, dt: float) -> MoverState:
-        """Moves every walker for `dt` seconds, reflecting at the lane edges."""
-        p = state.position + state.velocity * dt
+    def blocked(self, state: MoverState, robot: jax.Array) -> jax.Array:
+        """(M,) bool: the movers that the robot at `robot` (2,) stands in the way of: its centre
+        ahead of theirs along their heading by at most their yield distance, and within their
+        reach across it."""
+        offset = robot - state.position  # (M, 2)
+        speed = jnp.linalg.norm(state.velocity, axis=-1)
+        heading = state.velocity / jnp.maximum(speed, 1e-9)[:, None]
+        ahead = jnp.sum(offset * heading, -1)
+        across = jnp.abs(offset[:, 0] * heading[:, 1] - offset[:, 1] * heading[:, 0])
+        return ((speed > 0) & (ahead > 0) & (ahead <= self.yield_distance)
+                & (across <= self.reach))
+
+    def advance(self, state: MoverState, dt: float, robot=None) -> MoverState:
+        """Moves every walker for `dt` seconds, reflecting at the lane edges; with `robot` (2,),
+        the robot's position, a walker it stands in the way of (`blocked`) waits instead."""
+        step = state.velocity * dt
+        if robot is not None and self.count and np.any(self.yield_distance > 0):
+            step = jnp.where(self.blocked(state, robot)[:, None], 0.0, step)
+        p = state.position + step
         v = state.velocity
         over, under = p > self.hi, p < self.lo
         p = jnp.where(over, 2 * self.hi - p, jnp.where(under, 2 * self.lo - p, p))

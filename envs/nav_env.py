@@ -127,6 +127,10 @@ class EnvConfig:
     so that any start heading is collision-free."""
     goal_clearance: float = 0.35
     """Minimum distance from a goal to static obstacles (the chassis fits beside it)."""
+    movers_yield: bool = True
+    """Movers with a `yield_distance` (the canteen's pedestrians) stop while the robot stands in
+    their way; False: every mover keeps walking, through the robot too (SPEC's constant speeds
+    taken literally; NOTES.md says why the default is True)."""
     mover_start_distance: float = 1.5
     """Movers (pedestrians, the office_walls partitions) start at least this far (centre to
     centre) from the robot and from the goal where their lane allows."""
@@ -167,7 +171,8 @@ class EnvConfig:
             and not isinstance(self.goal_distance_scale, bool)
             and np.isfinite(self.goal_distance_scale) and self.goal_distance_scale > 0),
             "goal_distance_scale", "None or a finite number > 0 (metres)")
-        for f in ("render", "goal_marker", "random_bias_sign", "physics_contacts"):
+        for f in ("render", "goal_marker", "random_bias_sign", "physics_contacts",
+                  "movers_yield"):
             need(isinstance(getattr(self, f), bool), f, "True or False")
         need(self.camera_method in ("auto",) + CAMERA_METHODS, "camera_method",
              ", ".join(("auto",) + CAMERA_METHODS))
@@ -298,7 +303,12 @@ class NavEnv:
                        if config.render else None)
         self.rangefinder = Rangefinder(model, geo.obstacle_geoms, config.num_range_rays,
                                        config.range_max, half_length, half_width)
-        self.movers = Movers(spec.movers)
+        movers = spec.movers if config.movers_yield else tuple(
+            dataclasses.replace(m, yield_distance=0.0) for m in spec.movers)
+        # a mover stops when the robot's centre is within both radii of its path
+        radii = (model.geom_size[geo.mover_geoms, 0] if len(geo.mover_geoms) == len(movers)
+                 else 0.0)  # capsule radii, one geom a mover
+        self.movers = Movers(movers, reach=float(np.hypot(half_length, half_width)) + radii)
 
         min_dist = (spec.min_start_goal_distance if config.min_start_goal_distance is None
                     else config.min_start_goal_distance)
@@ -392,7 +402,8 @@ class NavEnv:
         """Pedestrians and physics for one control period."""
         info = dict(state.info)
         command = self.commands(action)
-        movers = self.movers.advance(info["movers"], self.config.control_dt)
+        movers = self.movers.advance(info["movers"], self.config.control_dt,
+                                     robot=state.data.qpos[:2])
         data = state.data.replace(
             ctrl=jnp.array([command[0], 0.0, command[1]]),
             mocap_pos=self._mocap(state.data.mocap_pos, info["goal"], movers),

@@ -56,6 +56,10 @@ class MoverSpec:
     """Walking direction: "x" or "y" (along that axis, either way) or "free" (any heading)."""
     speed_range: tuple[float, float] = (0.5, 1.5)
     """Speed ~ U(lo, hi) in m/s, drawn per episode."""
+    yield_distance: float = 0.0
+    """A pedestrian stops while the robot stands in its way: centre ahead of its own by at most
+    this (m) along its heading, and within the two bodies' reach across it (`envs.movers`); it
+    walks on once the way is clear. 0: it never stops, and walks through the robot."""
 
     def __post_init__(self):
         if self.axis not in ("x", "y", "free"):
@@ -65,6 +69,8 @@ class MoverSpec:
             raise invalid("MoverSpec.lane", self.lane, "(xmin, xmax, ymin, ymax)")
         if not 0 <= self.speed_range[0] <= self.speed_range[1]:
             raise invalid("MoverSpec.speed_range", self.speed_range, "0 <= lo <= hi")
+        if not (isinstance(self.yield_distance, (int, float)) and self.yield_distance >= 0):
+            raise invalid("MoverSpec.yield_distance", self.yield_distance, ">= 0 (metres)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,6 +25,10 @@ OFFICE_WALLS = (
     (0.75, "y", (-4.0, 4.0, -2.6, 2.6)),
 )
 OFFICE_WALL_HEIGHT = 1.5
+# A canteen pedestrian stops while the robot's centre is at most this far ahead of its own (m)
+# and in its path: about 0.35 m short of touching the chassis at the fastest walking speed
+# (contact at 0.51-0.64 m centre to centre; a 1.5 m/s step is 0.15 m). envs.movers; NOTES.md.
+PEDESTRIAN_YIELD_DISTANCE = 1.0
 
 # Canteen pedestrian lanes (xmin, xmax, ymin, ymax) and walking axis.
 CANTEEN_LANES = (
@@ -132,7 +136,8 @@ CANTEEN = SceneSpec(
     name="canteen",
     xml="canteen.xml",
     description="dynamic canteen (Fig. 3b): 8 tables with benches, a counter, 6 pedestrians",
-    movers=tuple(MoverSpec(lane=lane, axis=axis) for lane, axis in CANTEEN_LANES),
+    movers=tuple(MoverSpec(lane=lane, axis=axis, yield_distance=PEDESTRIAN_YIELD_DISTANCE)
+                 for lane, axis in CANTEEN_LANES),
 )
 
 def _maze(name: str, description: str, route) -> SceneSpec:

@@ -2,7 +2,10 @@
 pedestrians): reset `--episodes` episodes of a scene, command zero speed for `--steps` steps,
 and count the episodes with a collision and the step of the first.
 
-    python experiments/pedestrian_hits.py --scene canteen --episodes 200 --steps 200
+    python experiments/pedestrian_hits.py --scene canteen --episodes 200 --steps 200 [--no-yield]
+
+`--no-yield` makes every mover walk on through the robot (`EnvConfig.movers_yield=False`, the
+behaviour before session 18); by default the canteen's pedestrians stop for it.
 """
 
 from __future__ import annotations
@@ -26,8 +29,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-yield", action="store_true",
+                    help="movers walk through the robot (movers_yield=False)")
     args = ap.parse_args(argv)
-    env = envs.make(args.scene, render=False, image_height=4, image_width=4)
+    env = envs.make(args.scene, render=False, image_height=4, image_width=4,
+                    movers_yield=not args.no_yield)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
     state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, jnp.int32(0))
     step = jax.jit(jax.vmap(env.step, in_axes=(0, None)))
@@ -40,6 +46,7 @@ def main(argv=None) -> dict:
         first[now & ~hit] = t
         hit |= now
     row = dict(scene=args.scene, episodes=args.episodes, steps=args.steps,
+               movers_yield=not args.no_yield,
                hit_rate=float(hit.mean()),
                median_first_hit_step=float(np.median(first[hit])) if hit.any() else None)
     print(json.dumps(row))

@@ -202,6 +202,67 @@ def test_pedestrians_walk_at_drawn_speeds(small_overrides):
     np.testing.assert_allclose(xpos, p1, atol=1e-5)
 
 
+def test_pedestrians_stop_for_a_robot_in_their_way_and_walk_on():
+    """`Movers.blocked` against a NumPy version of its rule on random walkers (the robot's centre
+    ahead of a walker's by at most its yield distance along its heading, and within its reach
+    across it), then `advance`: a blocked walker keeps its place and velocity for the period,
+    every other one walks its speed x dt; a walker without a yield distance never stops."""
+    from envs.movers import Movers, MoverState
+    from envs.scene import MoverSpec
+
+    rng = np.random.default_rng(0)
+    m = 400
+    yd = np.where(np.arange(m) % 5 == 0, 0.0, rng.uniform(0.5, 1.5, m))
+    specs = tuple(MoverSpec(lane=(-9.0, 9.0, -9.0, 9.0), axis="free", yield_distance=float(d))
+                  for d in yd)
+    reach = rng.uniform(0.4, 0.8, m)
+    movers = Movers(specs, reach=reach)
+    pos = rng.uniform(-2.0, 2.0, (m, 2)).astype(np.float32)
+    vel = (rng.normal(size=(m, 2)) * rng.uniform(0.5, 1.5, (m, 1))).astype(np.float32)
+    robot = np.array([0.3, -0.2], np.float32)
+    state = MoverState(position=jnp.asarray(pos), velocity=jnp.asarray(vel))
+    # the rule in NumPy
+    off = robot - pos
+    head = vel / np.linalg.norm(vel, axis=-1, keepdims=True)
+    ahead = np.sum(off * head, -1)
+    across = np.abs(off[:, 0] * head[:, 1] - off[:, 1] * head[:, 0])
+    want = (ahead > 0) & (ahead <= yd) & (across <= reach)
+    got = np.asarray(movers.blocked(state, jnp.asarray(robot)))
+    np.testing.assert_array_equal(got, want)
+    assert 20 < want.sum() < m // 2 and not want[yd == 0].any()
+    nxt = movers.advance(state, 0.1, robot=jnp.asarray(robot))
+    p1 = np.asarray(nxt.position)
+    np.testing.assert_array_equal(p1[want], pos[want])
+    np.testing.assert_allclose(p1[~want], pos[~want] + 0.1 * vel[~want], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(nxt.velocity), vel)  # nothing reflected here
+    free = movers.advance(state, 0.1)  # no robot given: every walker walks
+    np.testing.assert_allclose(np.asarray(free.position), pos + 0.1 * vel, atol=1e-6)
+    with pytest.raises(ValueError, match="yield_distance"):
+        MoverSpec(lane=(0.0, 1.0, 0.0, 1.0), yield_distance=-0.5)
+
+
+def test_canteen_pedestrians_never_walk_into_a_robot_that_stands_still():
+    """The canteen with a robot that stands still (zero speed command) for 120 steps: with the
+    pedestrians yielding (the default) no episode has a collision; with `movers_yield=False`
+    (every walker walks on, through the robot) most of them do (75.5 % of 200 episodes over
+    200 steps, NOTES.md)."""
+    hits = {}
+    for yields in (True, False):
+        env = envs.make("canteen", render=False, image_height=4, image_width=4,
+                        movers_yield=yields)
+        state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+            jax.random.split(jax.random.PRNGKey(3), 24), jnp.int32(0))
+
+        def run(state):
+            def body(s, _):
+                s = jax.vmap(env.step, in_axes=(0, None))(s, jnp.array([-1.0, 0.0]))
+                return s, s.metrics["collision"]
+            return jax.lax.scan(body, state, None, length=120)[1]
+        hits[yields] = np.asarray(jax.jit(run)(state)).max(0)
+    assert hits[True].sum() == 0, hits
+    assert hits[False].mean() >= 0.4, hits
+
+
 def test_bad_names_and_overrides():
     with pytest.raises(ValueError, match="scene='nope' is invalid.*office"):
         envs.make("nope")
@@ -215,6 +276,8 @@ def test_bad_names_and_overrides():
         envs.make("office", fov_deg=400)
     with pytest.raises(ValueError, match="camera_method=.sometimes.*auto, reference, culled, fused"):
         envs.make("office", camera_method="sometimes")
+    with pytest.raises(ValueError, match="movers_yield='yes' is invalid; allowed: True or False"):
+        envs.make("canteen", movers_yield="yes", render=False)
     for bad in (0.0, -3.0, float("nan"), True):
         with pytest.raises(ValueError, match=r"goal_distance_scale=.*finite number > 0"):
             envs.make("office", goal_distance_scale=bad, render=False)
