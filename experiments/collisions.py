@@ -1,0 +1,103 @@
+"""Where a trained agent collides: for each test episode of a run in a scene, how it ended and,
+at a collision, the rangefinder ray with the least clearance (its body-frame angle: 0 ahead,
+90 left; the chassis's front corners are near +-45 degrees), the distance to the nearest
+moving obstacle, and the last actions (NOTES.md: the maze's failures).
+
+    python experiments/collisions.py --run DIR --scene maze_forward --episodes 20 [--noise level0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+
+def main(argv=None) -> list[dict]:
+    import envs
+    from envs import noise as noise_lib
+    from eirm_jax.checkpoint import Checkpointer, load_config_json
+    from eirm_jax.config import TrainConfig
+    from eirm_jax.trainer import programs
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--scene", default="maze_forward")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--noise", default="level0", choices=noise_lib.PRESET_NAMES)
+    ap.add_argument("--seed", type=int, default=7)
+    args = ap.parse_args(argv)
+    if args.episodes <= 0:
+        raise SystemExit(f"--episodes {args.episodes}: a positive integer is allowed")
+    if args.scene not in envs.registered():
+        raise SystemExit(f"--scene {args.scene!r}: allowed: {', '.join(envs.registered())}")
+    run = pathlib.Path(args.run)
+    config = TrainConfig.from_dict(load_config_json(run / "config.json"))
+    if len(config.seed_list) != 1:
+        raise SystemExit(f"--run {args.run}: a run of one seed is needed ({config.seeds!r})")
+    trainer, (init, _, keys, _) = programs(config, 1)
+    ck = Checkpointer(run / "checkpoints")
+    try:
+        state, _ = ck.restore(sorted(ck.manager.all_steps())[-1], init(keys))
+    finally:
+        ck.close()
+    env = envs.make(args.scene, image_height=config.image_height, image_width=config.image_width,
+                    noise=config.noise, goal_distance_scale=trainer.goal_distance_scale)
+    extent = jnp.asarray(env.rangefinder.extent)
+    model = state.model.params if state.model is not None else None
+    e = args.episodes
+
+    def episodes(rng):
+        k_reset, k_run = jax.random.split(rng)
+        s = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, e),
+                                                   jnp.int32(noise_lib.regime_index(args.noise)))
+
+        def body(loop, k):
+            s, alive = loop
+            a, _, _ = trainer.act(state.params, model, s.obs, k, deterministic=True,
+                                  noise_model=s.info["noise_model"])
+            n = jax.vmap(env.step)(s, a)
+            margin = n.obs["ranges"] - extent
+            if env.movers.count:
+                mover = jnp.min(jnp.linalg.norm(n.info["movers"].position
+                                                - n.metrics["true_position"][:, None], axis=-1), -1)
+            else:
+                mover = jnp.full(e, jnp.inf)
+            rec = dict(alive=alive, collision=n.metrics["collision"], success=n.metrics["success"],
+                       ray=jnp.argmin(margin, -1), mover=mover, action=a)
+            return (n, alive & (n.done == 0)), rec
+        return jax.lax.scan(body, (s, jnp.ones(e, bool)),
+                            jax.random.split(k_run, env.config.max_steps))[1]
+
+    tr = jax.device_get(jax.jit(episodes)(jax.random.PRNGKey(args.seed)))
+    rays = int(extent.shape[0])
+    rows = []
+    for i in range(e):
+        t = int(tr["alive"][:, i].sum()) - 1
+        end = ("success" if tr["success"][t, i] else
+               "collision" if tr["collision"][t, i] else "time-out")
+        angle = float(tr["ray"][t, i]) * 360.0 / rays
+        rows.append(dict(episode=i, steps=t + 1, end=end,
+                         ray_deg=(angle if angle <= 180 else angle - 360) if end == "collision"
+                         else None,
+                         nearest_mover_m=float(tr["mover"][t, i]),
+                         last_actions=np.round(tr["action"][max(t - 2, 0):t + 1, i], 2).tolist()))
+        print(json.dumps(rows[-1]), flush=True)
+    ends = [r["end"] for r in rows]
+    corners = sum(1 for r in rows if r["ray_deg"] is not None and 30 <= abs(r["ray_deg"]) <= 60)
+    print(f"{args.scene} {args.noise}: {ends.count('success')} successes, "
+          f"{ends.count('collision')} collisions ({corners} at a front corner, 30-60 degrees), "
+          f"{ends.count('time-out')} time-outs of {e}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
