@@ -11,6 +11,7 @@
 #     bash experiments/gpu_calls.sh camera_env   # issue 12: the cameras and the env at 4,096 envs
 #     bash experiments/gpu_calls.sh learner_sweep  # issue 12: cameras, env step, learner sweep, profiles
 #     bash experiments/gpu_calls.sh short12        # issue 12: learner_sweep cut to about 6 minutes
+#     bash experiments/gpu_calls.sh h100_rows      # issue 12: short12 without the learner (4 min)
 #     bash experiments/gpu_calls.sh camera_sweep   # issue 12: camera and env step against envs
 #     bash experiments/gpu_calls.sh scenes_sweep   # issue 12: the three cameras on every scene
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
@@ -297,6 +298,20 @@ short12)
       --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
     echo "== bench_train, batch 32 x seeds 1,3"
     train_rows 110 experiments/bench_train.py 32 1,3 bench_train_b32.json
+  } > "$OUT/log.txt" 2>&1
+  ;;
+h100_rows)
+  # `short12` without the learner, about 4 minutes, for a budget of about 5 minutes: the fused
+  # and the reference camera at 4,096 envs, the env step's three paths, the deployed step
+  # profiled (issue 12's rows an H100 has not yet measured)
+  {
+    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
+    render_row camera_fused 60
+    render_row camera 40
+    unset XLA_FLAGS
+    env_rows 80
+    echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
+      --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
 camera_sweep)
