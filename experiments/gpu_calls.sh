@@ -12,6 +12,7 @@
 #     bash experiments/gpu_calls.sh learner_sweep  # issue 12: cameras, env step, learner sweep, profiles
 #     bash experiments/gpu_calls.sh short12        # issue 12: learner_sweep cut to about 6 minutes
 #     bash experiments/gpu_calls.sh h100_rows      # issue 12: short12 without the learner (4 min)
+#     bash experiments/gpu_calls.sh h100_min       # issue 12: the fused camera and env step only
 #     bash experiments/gpu_calls.sh camera_sweep   # issue 12: camera and env step against envs
 #     bash experiments/gpu_calls.sh scenes_sweep   # issue 12: the three cameras on every scene
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
@@ -312,6 +313,15 @@ h100_rows)
     env_rows 80
     echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
+  } > "$OUT/log.txt" 2>&1
+  ;;
+h100_min)
+  # the least of it, about 2.5 minutes: the fused camera at 4,096 envs and the env step's paths
+  {
+    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
+    render_row camera_fused 60
+    unset XLA_FLAGS
+    env_rows 80
   } > "$OUT/log.txt" 2>&1
   ;;
 camera_sweep)
