@@ -17,7 +17,12 @@ def _installed_outside_checkout() -> bool:
                          env={**os.environ, "PYTHONPATH": ""})
     # the last line: mujoco-mjx prints its optional-backend probe ("Failed to import warp") first
     last = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
-    return out.returncode == 0 and not last.startswith(str(REPO))
+    # a path inside the checkout, by components: a venv at <checkout>-venv is outside it
+    return out.returncode == 0 and bool(last) and not _inside_checkout(last)
+
+
+def _inside_checkout(path: str) -> bool:
+    return pathlib.Path(path).resolve().is_relative_to(REPO)
 
 
 @pytest.mark.skipif(not _installed_outside_checkout(),
@@ -30,7 +35,8 @@ def test_installed_scenes_load():
                          env={**os.environ, "PYTHONPATH": ""})
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("ok")
-    assert str(REPO) not in out.stdout
+    assert not any(_inside_checkout(line) for line in out.stdout.splitlines()
+                   if line.startswith("/")), out.stdout
 
 
 def _loaded_after(imports: str, prefixes: tuple[str, ...]) -> list[str]:
