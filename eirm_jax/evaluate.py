@@ -242,16 +242,57 @@ def _names(flag: str, value: str, allowed) -> list[str]:
     return names
 
 
+def load_run_config(run):
+    """The `TrainConfig` of the training output directory `run`; a missing or malformed
+    config.json raises `CheckpointError` naming it."""
+    from eirm_jax.checkpoint import CheckpointError, load_config_json
+    from eirm_jax.config import TrainConfig, validate
+
+    cfg_path = pathlib.Path(run) / "config.json"
+    if not cfg_path.is_file():
+        raise CheckpointError(f"--run={run!r}: {cfg_path} does not exist; not a training "
+                              "output directory")
+    try:
+        config = TrainConfig.from_dict(load_config_json(cfg_path))
+        validate(config)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{cfg_path} is not a training config: {e}") from None
+    return config
+
+
+def restore_run(run, config, checkpoint=None):
+    """(trainer, state, checkpoint number, its meta) of `run` trained with `config`: checkpoint
+    `checkpoint` (default the newest) restored into the programs of a run just trained. No
+    checkpoints/ directory or an unknown number raises `CheckpointError` naming the allowed."""
+    from eirm_jax.checkpoint import CheckpointError, Checkpointer
+    from eirm_jax.trainer import programs
+
+    ckpt_dir = pathlib.Path(run) / "checkpoints"
+    if not ckpt_dir.is_dir():
+        raise CheckpointError(f"--run={run!r}: no checkpoints/ directory")
+    trainer, (init, _, keys, _) = programs(config, 1)  # the programs of a run just trained
+    checkpointer = Checkpointer(ckpt_dir)
+    steps = sorted(checkpointer.manager.all_steps())
+    number = checkpoint if checkpoint is not None else (steps[-1] if steps else None)
+    if number is None or number not in steps:
+        checkpointer.close()
+        raise CheckpointError(f"--checkpoint={number!r} is invalid; allowed: "
+                              f"{', '.join(map(str, steps)) or 'none (no checkpoint written)'}")
+    try:
+        state, meta = checkpointer.restore(number, init(keys))
+    finally:
+        checkpointer.close()
+    return trainer, state, number, meta
+
+
 def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[dict]:
     """Restores the checkpoint and evaluates every (scene, noise, seed); returns the rows.
 
     Episode keys follow the training run's own evaluations (10,000 + seed + env step), so the
     training noise at the final checkpoint repeats the run's final evaluation."""
     from envs import noise as noise_lib
-    from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
-                                     write_text_atomic)
-    from eirm_jax.config import TrainConfig, refuse, validate
-    from eirm_jax.trainer import programs
+    from eirm_jax.checkpoint import write_text_atomic
+    from eirm_jax.config import refuse
 
     if not isinstance(ec.episodes, int) or ec.episodes <= 0:
         refuse("episodes", ec.episodes, "a positive integer")
@@ -269,33 +310,13 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
         return _evaluate_controller(ec, noises, log, controller_config)
     if ec.run is None:
         refuse("run", None, "a training output directory, or --controller mpc_cbf")
-    run_dir = pathlib.Path(ec.run)
-    cfg_path, ckpt_dir = run_dir / "config.json", run_dir / "checkpoints"
-    if not cfg_path.is_file():
-        raise CheckpointError(f"--run={ec.run!r}: {cfg_path} does not exist; not a training "
-                              "output directory")
-    try:
-        config = TrainConfig.from_dict(load_config_json(cfg_path))
-        validate(config)
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{cfg_path} is not a training config: {e}") from None
+    config = load_run_config(ec.run)
     scenes = (_names("scenes", ec.scenes, envs.registered()) if ec.scenes
               else list(config.scene_list))
-    if not ckpt_dir.is_dir():
-        raise CheckpointError(f"--run={ec.run!r}: no checkpoints/ directory")
     seeds = config.seed_list
-    trainer, (init, _, keys, _) = programs(config, 1)  # the programs of a run just trained
-    checkpointer = Checkpointer(ckpt_dir)
-    steps = sorted(checkpointer.manager.all_steps())
-    number = ec.checkpoint if ec.checkpoint is not None else (steps[-1] if steps else None)
-    if number is None or number not in steps:
-        checkpointer.close()
-        raise CheckpointError(f"--checkpoint={number!r} is invalid; allowed: "
-                              f"{', '.join(map(str, steps)) or 'none (no checkpoint written)'}")
-    try:
-        state, meta = checkpointer.restore(number, init(keys))
-    finally:
-        checkpointer.close()
+    trainer, state, number, meta = restore_run(ec.run, config, ec.checkpoint)
+    run_dir = pathlib.Path(ec.run)
+    ckpt_dir = run_dir / "checkpoints"
     env_step = int(meta["step"])
     log(f"{config.algo} from {ckpt_dir / str(number)} (env step {env_step:,}): "
         f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")

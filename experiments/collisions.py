@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pathlib
 import sys
 
 import jax
@@ -24,9 +23,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 def main(argv=None) -> list[dict]:
     import envs
     from envs import noise as noise_lib
-    from eirm_jax.checkpoint import Checkpointer, load_config_json
-    from eirm_jax.config import TrainConfig
-    from eirm_jax.trainer import programs
+    from eirm_jax.checkpoint import CheckpointError
+    from eirm_jax.evaluate import load_run_config, restore_run
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", required=True)
@@ -39,16 +37,13 @@ def main(argv=None) -> list[dict]:
         raise SystemExit(f"--episodes {args.episodes}: a positive integer is allowed")
     if args.scene not in envs.registered():
         raise SystemExit(f"--scene {args.scene!r}: allowed: {', '.join(envs.registered())}")
-    run = pathlib.Path(args.run)
-    config = TrainConfig.from_dict(load_config_json(run / "config.json"))
-    if len(config.seed_list) != 1:
-        raise SystemExit(f"--run {args.run}: a run of one seed is needed ({config.seeds!r})")
-    trainer, (init, _, keys, _) = programs(config, 1)
-    ck = Checkpointer(run / "checkpoints")
     try:
-        state, _ = ck.restore(sorted(ck.manager.all_steps())[-1], init(keys))
-    finally:
-        ck.close()
+        config = load_run_config(args.run)
+        if len(config.seed_list) != 1:
+            raise SystemExit(f"--run {args.run}: a run of one seed is needed ({config.seeds!r})")
+        trainer, state, _, _ = restore_run(args.run, config)
+    except CheckpointError as e:
+        raise SystemExit(str(e)) from None
     env = envs.make(args.scene, image_height=config.image_height, image_width=config.image_width,
                     noise=config.noise, goal_distance_scale=trainer.goal_distance_scale)
     extent = jnp.asarray(env.rangefinder.extent)
