@@ -305,9 +305,12 @@ class NavEnv:
                                        config.range_max, half_length, half_width)
         movers = spec.movers if config.movers_yield else tuple(
             dataclasses.replace(m, yield_distance=0.0) for m in spec.movers)
-        # a mover stops when the robot's centre is within both radii of its path
-        radii = (model.geom_size[geo.mover_geoms, 0] if len(geo.mover_geoms) == len(movers)
-                 else 0.0)  # capsule radii, one geom a mover
+        # a mover stops when the robot's centre is within both radii of its path (its capsule's
+        # radius: one geom a mover, as xml/generate.py writes them)
+        if any(m.yield_distance > 0 for m in movers) and len(geo.mover_geoms) != len(movers):
+            raise ValueError(f"scene {spec.name!r}: movers with a yield_distance need one geom "
+                             f"each; the MJCF has {len(geo.mover_geoms)} for {len(movers)}")
+        radii = model.geom_size[geo.mover_geoms, 0] if len(geo.mover_geoms) else 0.0
         self.movers = Movers(movers, reach=float(np.hypot(half_length, half_width)) + radii)
 
         min_dist = (spec.min_start_goal_distance if config.min_start_goal_distance is None
