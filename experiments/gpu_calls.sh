@@ -80,6 +80,19 @@ act_benches() {
     --json "$OUT/bench_act_graphs.json"
 }
 
+# issue 12's rows that an H100 has not yet measured, about 4 minutes: the fused and the
+# reference camera at 4,096 envs (both rows merged into bench_render.json), the env step's three
+# paths, the deployed step profiled
+short_rows() {
+  export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
+  render_row camera_fused 60
+  render_row camera 40
+  unset XLA_FLAGS
+  env_rows 80
+  echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
+    --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
+}
+
 # the office reproduction at REPRO_STEPS env steps per seed (default 24k), 3 seeds, in two calls
 # (the device's 30 minutes per session allow about two ~9-minute calls): $1 the methods, $2 the
 # --jobs. Part 2 continues the directory part 1 brought back (carried as .repro/repro): finished
@@ -286,34 +299,17 @@ learner_sweep)
   } > "$OUT/log.txt" 2>&1
   ;;
 short12)
-  # `learner_sweep` cut to about 6 minutes for a nearly spent device budget: the fused and the
-  # reference camera at 4,096 envs, the env step's three paths, the learner at batch 32 with 1
-  # and 3 seeds, the deployed step profiled
+  # `learner_sweep` cut to about 6 minutes for a nearly spent device budget: `h100_rows`, then
+  # the learner at batch 32 with 1 and 3 seeds
   {
-    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
-    render_row camera_fused 60  # both cameras' rows merged into bench_render.json
-    render_row camera 40
-    unset XLA_FLAGS
-    env_rows 80
-    echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
-      --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
+    short_rows
     echo "== bench_train, batch 32 x seeds 1,3"
     train_rows 110 experiments/bench_train.py 32 1,3 bench_train_b32.json
   } > "$OUT/log.txt" 2>&1
   ;;
 h100_rows)
-  # `short12` without the learner, about 4 minutes, for a budget of about 5 minutes: the fused
-  # and the reference camera at 4,096 envs, the env step's three paths, the deployed step
-  # profiled (issue 12's rows an H100 has not yet measured)
-  {
-    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
-    render_row camera_fused 60
-    render_row camera 40
-    unset XLA_FLAGS
-    env_rows 80
-    echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
-      --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
-  } > "$OUT/log.txt" 2>&1
+  # `short12` without the learner, about 4 minutes, for a budget of about 5 minutes
+  short_rows > "$OUT/log.txt" 2>&1
   ;;
 h100_min)
   # the least of it, about 2.5 minutes: the fused camera at 4,096 envs and the env step's paths
@@ -400,7 +396,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 learner_sweep|short12|camera_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
+  echo "usage: $0 learner_sweep|short12|h100_rows|h100_min|camera_sweep|scenes_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
