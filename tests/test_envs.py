@@ -479,3 +479,34 @@ def test_dense_walls_experiment_registers_its_office_and_refuses_bad_sizes():
     for bad, flag in (((6, 2.0), "--walls 6"), ((8, 5.0), "--height 5.0")):
         with pytest.raises(SystemExit, match=flag):
             dense_walls.register(*bad)
+
+
+def test_corridors_experiment_moves_its_gaps_and_keeps_starts_and_goals_off_the_walls():
+    """experiments/corridors.py (issue 11's experiment): three partition walls whose centres are
+    drawn anew every episode within the middle of their lines, so that one end of each line
+    leaves a gap of at least half the line's slack; starts lie south of the first wall and goals
+    north of the last, clear of them by more than the chassis' half diagonal; a bad wall length
+    is refused by name."""
+    from experiments import corridors
+
+    name = corridors.register(5.5)
+    env = envs.make(name, render=False)
+    n = 64
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
+    pos = np.asarray(state.data.mocap_pos)[:, env._mover_mocap, :2]
+    walls = pos[:, :3]
+    half = env.mj_model.geom_size[env.geometry.mover_geoms[:3]]
+    np.testing.assert_allclose(half[:, 0], 2.75)
+    np.testing.assert_allclose(walls[..., 1], np.broadcast_to(corridors.LINES, (n, 3)), atol=1e-6)
+    assert np.all(np.abs(walls[..., 0]) <= 1.25 + 1e-5) and np.all(walls[..., 0].std(0) > 0.4)
+    inner = corridors.HALF_X - 0.05
+    gaps = np.stack([walls[..., 0] - 2.75 + inner, inner - walls[..., 0] - 2.75], -1)
+    assert np.all(gaps.max(-1) >= 1.15 - 1e-5)  # (8 - 5.5) / 2 less the outer walls' faces
+    start, goal = np.asarray(state.data.qpos[:, :2]), np.asarray(state.info["goal"])
+    reach = float(np.hypot(*env.chassis_half))
+    assert np.all(start[:, 1] < corridors.LINES[0] - 0.05 - reach)
+    assert np.all(goal[:, 1] > corridors.LINES[-1] + 0.05 + reach)
+    assert env.spec.dynamic and np.all(np.abs(np.asarray(state.info["movers"].velocity[:, 3:]))
+                                       .max(-1) >= 0.3 - 1e-5)
+    with pytest.raises(SystemExit, match="--wall-length 7.5"):
+        corridors.register(7.5)
