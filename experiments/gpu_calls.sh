@@ -5,6 +5,7 @@
 #
 #     bash experiments/gpu_calls.sh canteen      # issue 9: canteen, eirm, 3 seeds, + a GIF
 #     bash experiments/gpu_calls.sh multiscene   # issue 11: office+canteen, then maze zero-shot
+#     bash experiments/gpu_calls.sh corridors    # issue 11: eirm on corridors (experiments/) + canteen, mazes
 #     bash experiments/gpu_calls.sh mbpo         # issue 9: mbpo, 3 seeds, two real/virtual mixes
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
@@ -162,6 +163,24 @@ multiscene)
               --maze-episodes 20 --maze-scenes maze,maze_forward
               --video-scene ${VIDEO_SCENE:-maze_forward}" \
     "--scene ${TRAIN_SCENES:-office,canteen} --eval-episodes 50 --time-limit-s $T"
+  ;;
+corridors)
+  # issue 11's maze question at the paper's scale: eirm trained on the corridor hall of
+  # experiments/corridors.py (gaps moving every episode) and the canteen, TRAIN_S (default 300)
+  # of training, then both mazes and the office zero-shot (20 episodes x 3 levels); the run
+  # packed into runs.tar.gz (checkpoints left out) after each stage
+  T=${TRAIN_S:-300}
+  {
+    timeout $((T + 120)) python experiments/corridors.py train -- --scene corridors,canteen \
+      --algo eirm --seeds 0 --total-steps ${TOTAL:-200000} --time-limit-s $T --eval-episodes 50 \
+      --no-checkpoint-buffers --checkpoint-every 100000 --out /tmp/w/runs/eirm
+    echo "train exited with $? at $(date -u)"
+    tar --exclude=checkpoints -czf "$OUT/runs.tar.gz" -C /tmp/w runs
+    timeout 150 python experiments/corridors.py evaluate -- --run /tmp/w/runs/eirm \
+      --scenes maze_forward,maze,office --episodes 20 --out /tmp/w/runs/eirm/zero_shot.jsonl
+    echo "evaluate exited with $? at $(date -u)"
+    tar --exclude=checkpoints -czf "$OUT/runs.tar.gz" -C /tmp/w runs
+  } > "$OUT/log.txt" 2>&1
   ;;
 mbpo)
   # mbpo at MBPO's mix (half of each batch synthetic) and at the mix the CPU preset measured
