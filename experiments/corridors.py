@@ -17,9 +17,9 @@ it: 1.25 m by default). The four bands between them are 1.5 m corridors, as wide
 route (1.15-1.5 m). The robot starts in the southern band and its goal lies in the northern
 one, so every episode drives three corridors and turns through three gaps, toward the goal or
 away from it as the walls fall. Two small obstacles (the maze's: radius 0.12 m, 0.3-0.8 m/s)
-walk the middle bands. Not the maze: no vertical walls, no dead ends, no fixed layout, and the
-two mazes are never trained in. But corridors the agent must read from its camera, which the
-office and the canteen do not have.
+walk the middle bands along their north walls, leaving 1.2 m free beside them. Not the maze:
+no vertical walls, no dead ends, no fixed layout, and the two mazes are never trained in. But
+corridors the agent must read from its camera, which the office and the canteen do not have.
 """
 
 from __future__ import annotations
@@ -35,7 +35,12 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 HALF_X, HALF_Y = 4.0, 3.2
 LINES = (-1.6, 0.0, 1.6)
 HEIGHT = 2.0  # the maze's wall height (xml/generate.py WALL_HEIGHT)
-MOVER_BANDS = (-0.8, 0.8)
+# the two moving obstacles walk the middle bands hugging their north walls, as the maze's route
+# obstacle does (envs.scenes.maze_mover_lanes): 1.2 m stay free beside them. (A first version
+# walked the bands' centre lines, leaving 0.6 m either side: in 6 of the 11 collisions of 16
+# test episodes an obstacle walked into a robot that had stopped.)
+MOVER_RADIUS = 0.12
+MOVER_BANDS = tuple(y - 0.05 - 0.17 for y in LINES[1:])
 
 
 def _generator():
@@ -73,7 +78,7 @@ def register(wall_length: float = 5.5, name: str = "corridors") -> str:
     w.outer_walls()
     w.box_movers(walls, HEIGHT)
     edge = HALF_X - WALL_THICKNESS / 2 - 0.3
-    w.movers(len(MOVER_BANDS), 0.12, 0.8, [(0.0, y) for y in MOVER_BANDS])
+    w.movers(len(MOVER_BANDS), MOVER_RADIUS, 0.8, [(0.0, y) for y in MOVER_BANDS])
     folder = tempfile.mkdtemp(prefix=f"{name}_")
     shutil.copy(xml_dir() / "ugv.xml", folder)
     path = os.path.join(folder, f"{name}.xml")
