@@ -1,7 +1,9 @@
 """Where a trained agent collides: for each test episode of a run in a scene, how it ended and,
 at a collision, the rangefinder ray with the least clearance (its body-frame angle: 0 ahead,
 90 left; the chassis's front corners are near +-45 degrees), the distance to the nearest
-moving obstacle, and the last actions (NOTES.md: the maze's failures).
+moving obstacle, the last actions and the true pose at the end (x, y in m, heading in degrees),
+and for a model-based agent the monitor's predicted cost, EIRM and shield overrides of its last
+three actions (NOTES.md: the maze's failures).
 
     python experiments/collisions.py --run DIR --scene maze_forward --episodes 20 [--noise level0]
 """
@@ -57,8 +59,8 @@ def main(argv=None) -> list[dict]:
 
         def body(loop, k):
             s, alive = loop
-            a, _, _ = trainer.act(state.params, model, s.obs, k, deterministic=True,
-                                  noise_model=s.info["noise_model"])
+            a, _, info = trainer.act(state.params, model, s.obs, k, deterministic=True,
+                                     noise_model=s.info["noise_model"])
             n = jax.vmap(env.step)(s, a)
             margin = n.obs["ranges"] - extent
             if env.movers.count:
@@ -67,7 +69,13 @@ def main(argv=None) -> list[dict]:
             else:
                 mover = jnp.full(e, jnp.inf)
             rec = dict(alive=alive, collision=n.metrics["collision"], success=n.metrics["success"],
-                       ray=jnp.argmin(margin, -1), mover=mover, action=a)
+                       ray=jnp.argmin(margin, -1), mover=mover, action=a,
+                       pose=jnp.concatenate([n.metrics["true_position"],
+                                             n.data.qpos[:, 2:3]], -1))
+            if "report" in info:  # the monitor's word on the executed action (model-based)
+                rec.update(cost=info["report"].cost, eirm=info["report"].eirm)
+            if "shield_override" in info:
+                rec.update(override=info["shield_override"])
             return (n, alive & (n.done == 0)), rec
         return jax.lax.scan(body, (s, jnp.ones(e, bool)),
                             jax.random.split(k_run, env.config.max_steps))[1]
@@ -84,6 +92,11 @@ def main(argv=None) -> list[dict]:
                          ray_deg=(angle if angle <= 180 else angle - 360) if end == "collision"
                          else None,
                          nearest_mover_m=float(tr["mover"][t, i]),
+                         end_pose=[round(float(tr["pose"][t, i, 0]), 2),
+                                   round(float(tr["pose"][t, i, 1]), 2),
+                                   round(float(np.degrees(tr["pose"][t, i, 2])), 1)],
+                         **{f"last_{k}": np.round(tr[k][max(t - 2, 0):t + 1, i], 2).tolist()
+                            for k in ("cost", "eirm", "override") if k in tr},
                          last_actions=np.round(tr["action"][max(t - 2, 0):t + 1, i], 2).tolist()))
         print(json.dumps(rows[-1]), flush=True)
     ends = [r["end"] for r in rows]

@@ -371,3 +371,32 @@ def test_runs_that_differ_only_in_run_fields_share_programs(open_scene):
     assert made(out="/tmp/a", gamma=0.9)[0] is not first[0]  # a program field
     window = dict(inject="high", inject_window=(0.4, 0.6))  # the window is in total_steps
     assert made(**window)[0] is not made(total_steps=2 * STEPS, **window)[0]
+
+
+def test_collisions_experiment_reports_each_episode_end_pose_and_monitor(open_scene, learned,
+                                                                         capsys):
+    """experiments/collisions.py on a trained eirm run: one row per episode, its end named; a
+    collision names a ray angle, a time-out or success none; the end pose lies in the scene; the
+    monitor's cost and EIRM of the last actions are probabilities; a bad scene is refused."""
+    from experiments import collisions
+
+    rows = collisions.main(["--run", learned["eirm"]["out"], "--scene", "open",
+                            "--episodes", "6"])
+    env = envs.make("open", image_height=8, image_width=10)
+    x0, x1, y0, y1 = env.geometry.bounds
+    assert len(rows) == 6
+    for r in rows:
+        assert r["end"] in ("success", "collision", "time-out")
+        assert 1 <= r["steps"] <= env.config.max_steps
+        assert (r["ray_deg"] is not None) == (r["end"] == "collision")
+        if r["ray_deg"] is not None:
+            assert -180 <= r["ray_deg"] <= 180
+        x, y, _ = r["end_pose"]
+        assert x0 <= x <= x1 and y0 <= y <= y1
+        assert 1 <= len(r["last_cost"]) <= 3 and len(r["last_eirm"]) == len(r["last_cost"])
+        assert all(0 <= v <= 1 for v in r["last_cost"] + r["last_eirm"])
+        assert set(r["last_override"]) <= {0.0, 1.0}
+    summary = capsys.readouterr().out.strip().splitlines()[-1]
+    assert summary.startswith("open level0:") and "of 6" in summary
+    with pytest.raises(SystemExit, match="--scene 'nowhere'"):
+        collisions.main(["--run", learned["eirm"]["out"], "--scene", "nowhere"])
