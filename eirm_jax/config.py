@@ -36,6 +36,10 @@ GPU_PRESET = dict(image_height=128, image_width=160, num_envs=64, total_steps=20
                   hidden_sizes=(512, 256), model_hidden=(200, 200, 200),
                   encoder_dtype="bfloat16", kernel_size=5, batch_size=256, buffer_size=100_000,
                   warmup_steps=5000)
+# The shield's fixed fallback actions (TrainConfig.shield_fallbacks), in the policy's [-1, 1]^2
+# (v = (a0 + 1) / 2 * 1.2 m/s, w = a1 * 2 rad/s): stop; creep straight ahead at 0.06 m/s; turn
+# in place at 1 rad/s to the left and to the right.
+SHIELD_FALLBACKS = {"none": (), "brake": ((-1.0, 0.0), (-0.9, 0.0), (-1.0, 0.5), (-1.0, -0.5))}
 # Actor-critic updates per env step when --updates-per-iteration is unset (the update-to-data
 # ratio; updates_per_iteration = round(num_envs x this)).
 UTD = {"cpu": 0.5, "gpu": 0.25}
@@ -226,6 +230,11 @@ class TrainConfig:
     Default on for eirm variants."""
     shield_candidates: int = 8
     """K, candidate actions the shield considers."""
+    shield_fallbacks: str = "none"
+    """Fixed actions the shield considers beside its K policy samples: "none" (the paper's
+    shield) or "brake" (stop, creep straight ahead, turn in place either way: SHIELD_FALLBACKS),
+    for states where every sampled action breaks the constraint. Acting only: the critics and
+    the world model never train on them unless the shield runs them."""
     train_on_held_out: bool = False
     """Allow training in a scene registered as held out (the maze: zero-shot tests only)."""
 
@@ -387,6 +396,8 @@ def validate(c: TrainConfig) -> None:
         refuse("beta_init", c.beta_init, ">= 0")
     if c.ensemble_size < 2:
         refuse("ensemble_size", c.ensemble_size, ">= 2")
+    if c.shield_fallbacks not in SHIELD_FALLBACKS:
+        refuse("shield_fallbacks", c.shield_fallbacks, ", ".join(SHIELD_FALLBACKS))
     if c.shield and not c.method.shield_allowed:
         refuse("shield", c.shield, "only with " + ", ".join(
             a.name for a in ALGORITHMS.values() if a.shield_allowed))

@@ -44,7 +44,7 @@ from envs.nav_env import reached_goal, state_indices, task_reward
 from eirm_jax import integrity as im
 from eirm_jax import losses
 from envs import noise as noise_lib
-from eirm_jax.config import TrainConfig, validate
+from eirm_jax.config import SHIELD_FALLBACKS, TrainConfig, validate
 from eirm_jax.networks import (COST_MEMBER, REWARD_MEMBERS, AgentParams, apply_members,
                                make_networks, random_shift)
 from eirm_jax.replay import PER_ENV_FIELDS, RealBuffer, Transitions, VirtualBuffer, concat
@@ -283,7 +283,10 @@ class Trainer:
         if c.shield:
             k = c.shield_candidates
             samples = dist.sample(seed=k_cand, sample_shape=(k - 1,))  # (K-1, E, A)
-            cands = jnp.concatenate([default[None], samples], 0).swapaxes(0, 1)  # (E, K, A)
+            fixed = jnp.asarray(SHIELD_FALLBACKS[c.shield_fallbacks], default.dtype).reshape(
+                -1, 1, default.shape[-1])  # (F, 1, A): the fallbacks, for every env
+            fixed = jnp.broadcast_to(fixed, (fixed.shape[0],) + default.shape)
+            cands = jnp.concatenate([default[None], samples, fixed], 0).swapaxes(0, 1)  # E, K+F, A
             per_env = lambda x: x[:, None]  # noqa: E731  (E, ...) -> (E, 1, ...), against (E, K)
             rep = self.report(model_params, per_env(obs["state"]), per_env(z), cands,
                               jax.tree.map(per_env, noise_model))  # (E, K)

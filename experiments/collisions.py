@@ -11,6 +11,7 @@ three actions (NOTES.md: the maze's failures).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -34,6 +35,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--noise", default="level0", choices=noise_lib.PRESET_NAMES)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--shield-fallbacks", default=None,
+                    help="override the run's TrainConfig.shield_fallbacks (none, brake)")
     args = ap.parse_args(argv)
     if args.episodes <= 0:
         raise SystemExit(f"--episodes {args.episodes}: a positive integer is allowed")
@@ -41,6 +44,14 @@ def main(argv=None) -> list[dict]:
         raise SystemExit(f"--scene {args.scene!r}: allowed: {', '.join(envs.registered())}")
     try:
         config = load_run_config(args.run)
+        if args.shield_fallbacks is not None:
+            from eirm_jax.config import validate
+
+            config = dataclasses.replace(config, shield_fallbacks=args.shield_fallbacks)
+            try:
+                validate(config)
+            except ValueError as e:
+                raise SystemExit(f"--shield-fallbacks: {e}") from None
         if len(config.seed_list) != 1:
             raise SystemExit(f"--run {args.run}: a run of one seed is needed ({config.seeds!r})")
         trainer, state, _, _ = restore_run(args.run, config)

@@ -37,3 +37,45 @@ def test_deployed_step_acts_as_trainer_act_and_refuses_other_shapes():
         policy(one, nm, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="algo 'eirm' monitors with its world model"):
         DeployedPolicy(trainer, ts.params, None, obs, nm)
+
+
+def test_shield_fallbacks_run_when_every_sampled_action_breaks_the_constraint(monkeypatch):
+    """TrainConfig.shield_fallbacks="brake": the shield also weighs SHIELD_FALLBACKS' fixed
+    actions, so that when the monitor rates every policy sample above epsilon (forced here) and
+    a fallback within it, a fallback runs and the choice is feasible; without them the same
+    monitor leaves the least risky sample, flagged infeasible. A bad name is refused by name."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from eirm_jax.config import SHIELD_FALLBACKS, validate
+
+    cfg, _ = resolve(TrainConfig(scene="office", algo="eirm", shield_fallbacks="brake", **SIZES),
+                     "cpu")
+    k = cfg.shield_candidates
+    fallbacks = np.asarray(SHIELD_FALLBACKS["brake"], np.float32)
+    for name in ("brake", "none"):
+        trainer = Trainer(dataclasses.replace(cfg, shield_fallbacks=name))
+        ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+        obs, nm = ts.env.obs, ts.env.info["noise_model"]
+        original = trainer.report
+
+        def risky_samples(*args, original=original):
+            rep = original(*args)
+            index = jnp.arange(rep.eirm.shape[-1])
+            return rep.replace(eirm=jnp.broadcast_to(jnp.where(index < k, 0.9, 0.1),
+                                                     rep.eirm.shape))
+
+        monkeypatch.setattr(trainer, "report", risky_samples)
+        action, _, info = trainer.act(ts.params, ts.model.params, obs, jax.random.PRNGKey(1),
+                                      deterministic=True, noise_model=nm)
+        action = np.asarray(action)
+        is_fallback = np.any(np.all(np.abs(action[:, None] - fallbacks) < 1e-6, -1), -1)
+        if name == "brake":
+            assert is_fallback.all() and np.all(np.asarray(info["shield_infeasible"]) == 0)
+        else:
+            assert not is_fallback.any() and np.all(np.asarray(info["shield_infeasible"]) == 1)
+        assert np.all(np.asarray(info["shield_override"]) == (1 if name == "brake" else 0))
+    with pytest.raises(ValueError,
+                       match="--shield-fallbacks='wall' is invalid; allowed: none, brake"):
+        validate(dataclasses.replace(cfg, shield_fallbacks="wall"))
