@@ -179,6 +179,11 @@ corridors)
     timeout 150 python experiments/corridors.py evaluate -- --run /tmp/w/runs/eirm \
       --scenes maze_forward,maze,office --episodes 20 --out /tmp/w/runs/eirm/zero_shot.jsonl
     echo "evaluate exited with $? at $(date -u)"
+    # where it collides in maze_forward (session 19: every CPU agent at one wall end)
+    timeout 90 python -c "import sys; sys.path[:0] = ['experiments', '.']; import corridors
+corridors.register(); import collisions
+collisions.main(['--run', '/tmp/w/runs/eirm', '--scene', 'maze_forward', '--episodes', '20'])" \
+      > /tmp/w/runs/eirm/collisions_maze_forward.jsonl
     tar --exclude=checkpoints -czf "$OUT/runs.tar.gz" -C /tmp/w runs
   } > "$OUT/log.txt" 2>&1
   ;;
