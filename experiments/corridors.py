@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import sys
-import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from experiments.scene_files import generator, write_scene  # noqa: E402
 
 HALF_X, HALF_Y = 4.0, 3.2
 LINES = (-1.6, 0.0, 1.6)
@@ -43,18 +43,6 @@ MOVER_RADIUS = 0.12
 MOVER_BANDS = tuple(y - 0.05 - 0.17 for y in LINES[1:])
 
 
-def _generator():
-    """xml/generate.py as a module (its folder is not a package)."""
-    import importlib.util
-
-    if "xml_generate" not in sys.modules:
-        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "xml", "generate.py")
-        spec = importlib.util.spec_from_file_location("xml_generate", path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["xml_generate"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["xml_generate"]
-
 
 def layout(wall_length: float):
     """The partition walls as (half length, axis, region of the centre): one per line, its
@@ -66,24 +54,19 @@ def layout(wall_length: float):
 def register(wall_length: float = 5.5, name: str = "corridors") -> str:
     """Writes the scene's MJCF beside a copy of ugv.xml and registers it; returns its name."""
     import envs
-    from envs.scene import MoverSpec, SceneSpec, xml_dir
+    from envs.scene import MoverSpec, SceneSpec
     from envs.scenes import WALL_THICKNESS, wall_movers
 
     if not 2 * HALF_X - 4.0 <= wall_length <= 2 * HALF_X - 1.6:
         raise SystemExit(f"--wall-length {wall_length}: {2 * HALF_X - 4.0:g} to "
                          f"{2 * HALF_X - 1.6:g} m is allowed (the gaps must fit the robot)")
     walls = layout(wall_length)
-    gen = _generator()
-    w = gen.SceneWriter(name, HALF_X, HALF_Y)
+    w = generator().SceneWriter(name, HALF_X, HALF_Y)
     w.outer_walls()
     w.box_movers(walls, HEIGHT)
     edge = HALF_X - WALL_THICKNESS / 2 - 0.3
     w.movers(len(MOVER_BANDS), MOVER_RADIUS, 0.8, [(0.0, y) for y in MOVER_BANDS])
-    folder = tempfile.mkdtemp(prefix=f"{name}_")
-    shutil.copy(xml_dir() / "ugv.xml", folder)
-    path = os.path.join(folder, f"{name}.xml")
-    with open(path, "w") as f:
-        f.write(w.xml())
+    path = write_scene(w, name)
     # starts and goals keep 0.55 m from the partition lines (the chassis' half diagonal, 0.42 m,
     # and a little): the walls are movers, which the free-point search does not see
     inner = HALF_X - WALL_THICKNESS / 2

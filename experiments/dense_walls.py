@@ -17,30 +17,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import sys
-import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-
-def _generator():
-    """xml/generate.py as a module (its folder is not a package)."""
-    import importlib.util
-
-    if "xml_generate" not in sys.modules:
-        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "xml", "generate.py")
-        spec = importlib.util.spec_from_file_location("xml_generate", path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["xml_generate"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["xml_generate"]
+from experiments.scene_files import generator, write_scene  # noqa: E402
 
 
 def register(walls: int, height: float) -> str:
     """Writes the scene's MJCF beside a copy of ugv.xml and registers it; returns its name."""
     import envs
-    from envs.scene import SceneSpec, xml_dir
+    from envs.scene import SceneSpec
     from envs.scenes import OFFICE_WALLS, wall_movers
 
     if walls <= 0 or walls % len(OFFICE_WALLS):
@@ -49,12 +36,7 @@ def register(walls: int, height: float) -> str:
         raise SystemExit(f"--height {height}: 0.3 to 3.0 m is allowed")
     layout = OFFICE_WALLS * (walls // len(OFFICE_WALLS))
     name = f"office_walls{walls}"
-    folder = tempfile.mkdtemp(prefix=f"{name}_")
-    shutil.copy(xml_dir() / "ugv.xml", folder)
-    writer = _generator().office_walls(name, layout, height)
-    path = os.path.join(folder, f"{name}.xml")
-    with open(path, "w") as f:
-        f.write(writer.xml())
+    path = write_scene(generator().office_walls(name, layout, height), name)
     envs.register(SceneSpec(
         name=name, xml=path,
         description=f"static office, experiment: {walls} partition walls of {height:g} m "
