@@ -24,13 +24,13 @@ corridors the agent must read from its camera, which the office and the canteen 
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from experiments.scene_files import generator, write_scene  # noqa: E402
+from experiments.scene_files import (  # noqa: E402
+    generator, train_or_evaluate, write_scene)
 
 HALF_X, HALF_Y = 4.0, 3.2
 LINES = (-1.6, 0.0, 1.6)
@@ -85,21 +85,11 @@ def register(wall_length: float = 5.5, name: str = "corridors") -> str:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    rest = argv[argv.index("--") + 1:] if "--" in argv else []
-    own = argv[:argv.index("--")] if "--" in argv else argv
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("command", choices=("train", "evaluate"))
-    p.add_argument("--wall-length", type=float, default=5.5)
-    args = p.parse_args(own)
-    register(args.wall_length)
-    if args.command == "train":
-        from eirm_jax.train import main as train
+    def flags(p):
+        p.add_argument("--wall-length", type=float, default=5.5)
 
-        return train(rest)
-    from eirm_jax.evaluate import main as evaluate
-
-    return evaluate(rest)
+    return train_or_evaluate(sys.argv[1:] if argv is None else argv, __doc__.split("\n")[0],
+                             flags, lambda a: register(a.wall_length))
 
 
 if __name__ == "__main__":

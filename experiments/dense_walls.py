@@ -15,13 +15,13 @@ on it is evaluated by this script, which registers the same scene first.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from experiments.scene_files import generator, write_scene  # noqa: E402
+from experiments.scene_files import (  # noqa: E402
+    generator, train_or_evaluate, write_scene)
 
 
 def register(walls: int, height: float) -> str:
@@ -46,22 +46,12 @@ def register(walls: int, height: float) -> str:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    rest = argv[argv.index("--") + 1:] if "--" in argv else []
-    own = argv[:argv.index("--")] if "--" in argv else argv
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("command", choices=("train", "evaluate"))
-    p.add_argument("--walls", type=int, default=8)
-    p.add_argument("--height", type=float, default=2.0)
-    args = p.parse_args(own)
-    register(args.walls, args.height)
-    if args.command == "train":
-        from eirm_jax.train import main as train
+    def flags(p):
+        p.add_argument("--walls", type=int, default=8)
+        p.add_argument("--height", type=float, default=2.0)
 
-        return train(rest)
-    from eirm_jax.evaluate import main as evaluate
-
-    return evaluate(rest)
+    return train_or_evaluate(sys.argv[1:] if argv is None else argv, __doc__.split("\n")[0],
+                             flags, lambda a: register(a.walls, a.height))
 
 
 if __name__ == "__main__":

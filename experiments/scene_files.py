@@ -4,6 +4,7 @@ removed when the process exits."""
 
 from __future__ import annotations
 
+import argparse
 import atexit
 import importlib.util
 import os
@@ -37,3 +38,23 @@ def write_scene(writer, name: str) -> str:
     with open(path, "w") as f:
         f.write(writer.xml())
     return path
+
+
+def train_or_evaluate(argv, description: str, add_arguments, register) -> int:
+    """The experiments' command line: `train|evaluate [own flags] -- [flags of eirm_jax.train or
+    eirm_jax.evaluate]`. `add_arguments(parser)` adds the experiment's own flags;
+    `register(args)` registers its scene before the run starts."""
+    rest = argv[argv.index("--") + 1:] if "--" in argv else []
+    own = argv[:argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("command", choices=("train", "evaluate"))
+    add_arguments(p)
+    args = p.parse_args(own)
+    register(args)
+    if args.command == "train":
+        from eirm_jax.train import main as train
+
+        return train(rest)
+    from eirm_jax.evaluate import main as evaluate
+
+    return evaluate(rest)
