@@ -510,3 +510,26 @@ def test_corridors_experiment_moves_its_gaps_and_keeps_starts_and_goals_off_the_
                                        .max(-1) >= 0.3 - 1e-5)
     with pytest.raises(SystemExit, match="--wall-length 7.5"):
         corridors.register(7.5)
+
+
+def test_camera_mount_experiment_moves_the_camera_and_refuses_a_mount_off_the_chassis(
+        monkeypatch):
+    """experiments/camera_mount.py (issue 11's experiment): envs made after the patch render
+    from body-frame x = --camera-x at the same height, a frame that differs from the front
+    mount's at the same pose; a mount off the chassis is refused by name."""
+    from envs import nav_env
+    from experiments import camera_mount
+
+    monkeypatch.setattr(nav_env.NavEnv, "__init__", nav_env.NavEnv.__init__)  # undone after
+    front = envs.make("office", image_height=12, image_width=16)
+    camera_mount.patch(0.0)
+    centre = envs.make("office", image_height=12, image_width=16)
+    np.testing.assert_allclose(centre.camera_offset, [0.0, front.camera_offset[1],
+                                                      front.camera_offset[2]])
+    assert front.camera_offset[0] > 0.3
+    key = jax.random.PRNGKey(0)
+    a = np.asarray(jax.jit(front.reset)(key).obs["image"], np.float32)
+    b = np.asarray(jax.jit(centre.reset)(key).obs["image"], np.float32)
+    assert np.abs(a - b).mean() > 1.0
+    with pytest.raises(SystemExit, match="--camera-x 0.5"):
+        camera_mount.patch(0.5)
