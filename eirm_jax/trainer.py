@@ -287,9 +287,9 @@ class Trainer:
                 -1, 1, default.shape[-1])  # (F, 1, A): the fallbacks, for every env
             fixed = jnp.broadcast_to(fixed, (fixed.shape[0],) + default.shape)
             cands = jnp.concatenate([default[None], samples, fixed], 0).swapaxes(0, 1)  # E, K+F, A
-            per_env = lambda x: x[:, None]  # noqa: E731  (E, ...) -> (E, 1, ...), against (E, K)
+            per_env = lambda x: x[:, None]  # noqa: E731  (E, ...) -> (E, 1, ...), against cands
             rep = self.report(model_params, per_env(obs["state"]), per_env(z), cands,
-                              jax.tree.map(per_env, noise_model))  # (E, K)
+                              jax.tree.map(per_env, noise_model))  # (E, K+F)
             q = jnp.min(apply_members(  # the reward twins alone
                 self.nets.critic, params.critic, REWARD_MEMBERS,
                 jnp.broadcast_to(feats[:, None], cands.shape[:2] + feats.shape[-1:]), cands),

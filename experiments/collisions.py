@@ -27,6 +27,7 @@ def main(argv=None) -> list[dict]:
     import envs
     from envs import noise as noise_lib
     from eirm_jax.checkpoint import CheckpointError
+    from eirm_jax.config import SHIELD_FALLBACKS
     from eirm_jax.evaluate import load_run_config, restore_run
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -35,8 +36,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--noise", default="level0", choices=noise_lib.PRESET_NAMES)
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--shield-fallbacks", default=None,
-                    help="override the run's TrainConfig.shield_fallbacks (none, brake)")
+    ap.add_argument("--shield-fallbacks", default=None, choices=tuple(SHIELD_FALLBACKS),
+                    help="override the run's TrainConfig.shield_fallbacks")
     args = ap.parse_args(argv)
     if args.episodes <= 0:
         raise SystemExit(f"--episodes {args.episodes}: a positive integer is allowed")
@@ -45,13 +46,7 @@ def main(argv=None) -> list[dict]:
     try:
         config = load_run_config(args.run)
         if args.shield_fallbacks is not None:
-            from eirm_jax.config import validate
-
             config = dataclasses.replace(config, shield_fallbacks=args.shield_fallbacks)
-            try:
-                validate(config)
-            except ValueError as e:
-                raise SystemExit(f"--shield-fallbacks: {e}") from None
         if len(config.seed_list) != 1:
             raise SystemExit(f"--run {args.run}: a run of one seed is needed ({config.seeds!r})")
         trainer, state, _, _ = restore_run(args.run, config)

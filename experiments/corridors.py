@@ -29,6 +29,7 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+from envs.scenes import WALL_THICKNESS  # noqa: E402
 from experiments.scene_files import (  # noqa: E402
     generator, train_or_evaluate, write_scene)
 
@@ -40,8 +41,7 @@ HEIGHT = 2.0  # the maze's wall height (xml/generate.py WALL_HEIGHT)
 # walked the bands' centre lines, leaving 0.6 m either side: in 6 of the 11 collisions of 16
 # test episodes an obstacle walked into a robot that had stopped.)
 MOVER_RADIUS = 0.12
-MOVER_BANDS = tuple(y - 0.05 - 0.17 for y in LINES[1:])
-
+MOVER_BANDS = tuple(y - WALL_THICKNESS / 2 - 0.17 for y in LINES[1:])
 
 
 def layout(wall_length: float):
@@ -55,7 +55,7 @@ def register(wall_length: float = 5.5, name: str = "corridors") -> str:
     """Writes the scene's MJCF beside a copy of ugv.xml and registers it; returns its name."""
     import envs
     from envs.scene import MoverSpec, SceneSpec
-    from envs.scenes import WALL_THICKNESS, wall_movers
+    from envs.scenes import wall_movers
 
     if not 2 * HALF_X - 4.0 <= wall_length <= 2 * HALF_X - 1.6:
         raise SystemExit(f"--wall-length {wall_length}: {2 * HALF_X - 4.0:g} to "
@@ -64,13 +64,13 @@ def register(wall_length: float = 5.5, name: str = "corridors") -> str:
     w = generator().SceneWriter(name, HALF_X, HALF_Y)
     w.outer_walls()
     w.box_movers(walls, HEIGHT)
-    edge = HALF_X - WALL_THICKNESS / 2 - 0.3
     w.movers(len(MOVER_BANDS), MOVER_RADIUS, 0.8, [(0.0, y) for y in MOVER_BANDS])
     path = write_scene(w, name)
     # starts and goals keep 0.55 m from the partition lines (the chassis' half diagonal, 0.42 m,
     # and a little): the walls are movers, which the free-point search does not see
     inner = HALF_X - WALL_THICKNESS / 2
     keep = WALL_THICKNESS / 2 + 0.55
+    edge = inner - 0.3  # the obstacles turn back 0.3 m short of the end walls
     envs.register(SceneSpec(
         name=name, xml=path,
         description=f"training hall, experiment: three {wall_length:g} m partition walls whose "
