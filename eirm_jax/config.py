@@ -39,6 +39,7 @@ GPU_PRESET = dict(image_height=128, image_width=160, num_envs=64, total_steps=20
 # The shield's fixed fallback actions (TrainConfig.shield_fallbacks), in the policy's [-1, 1]^2
 # (v = (a0 + 1) / 2 * 1.2 m/s, w = a1 * 2 rad/s): stop; creep straight ahead at 0.06 m/s; turn
 # in place at 1 rad/s to the left and to the right.
+SEED_CONVS = ("unrolled", "patches")  # TrainConfig.seed_conv
 SHIELD_FALLBACKS = {"none": (), "brake": ((-1.0, 0.0), (-0.9, 0.0), (-1.0, 0.5), (-1.0, -0.5))}
 # Actor-critic updates per env step when --updates-per-iteration is unset (the update-to-data
 # ratio; updates_per_iteration = round(num_envs x this)).
@@ -205,6 +206,12 @@ class TrainConfig:
     """Compute dtype of the encoder's convolutions and projection: float32 or bfloat16
     (parameters, gradients, optimiser states and everything after the layer norm stay float32);
     default bfloat16 on a GPU (1.4x the training rate on an H100), float32 on CPU."""
+    seed_conv: str = "unrolled"
+    """How a program of several vmapped seeds runs its encoders' convolutions: "unrolled" (one
+    plain convolution per seed, one after another) or "patches" (each convolution as its
+    patches times the kernel, batched over the seeds as one batched matmul). The same
+    function; which is faster is measured by experiments/bench_train.py --seed-conv. One
+    seed's program always runs plain convolutions."""
     flat_optimizer: bool = False
     """Run each Adam optimiser over one flat vector of its parameters (optax.flatten): a few large
     elementwise kernels per update in place of several per parameter array, the same arithmetic
@@ -396,6 +403,8 @@ def validate(c: TrainConfig) -> None:
         refuse("beta_init", c.beta_init, ">= 0")
     if c.ensemble_size < 2:
         refuse("ensemble_size", c.ensemble_size, ">= 2")
+    if c.seed_conv not in SEED_CONVS:
+        refuse("seed_conv", c.seed_conv, ", ".join(SEED_CONVS))
     if c.shield_fallbacks not in SHIELD_FALLBACKS:
         refuse("shield_fallbacks", c.shield_fallbacks, ", ".join(SHIELD_FALLBACKS))
     if c.shield and not c.method.shield_allowed:

@@ -30,23 +30,63 @@ from jax.custom_batching import custom_vmap
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
+class PatchConv(nn.Module):
+    """`nn.Conv(features, (k, k), strides=(s, s), padding=k // 2)` computed as its patches
+    (`lax.conv_general_dilated_patches`, which holds no parameters) times the kernel as one
+    matmul: the same parameters ("kernel" (k, k, C_in, C_out) and "bias", initialised as
+    nn.Conv's) and the same function. Under a vmap over parameter sets (seeds) the matmul
+    batches as one batched GEMM and the patches fold into the batch, where a batched kernel
+    makes JAX's rule for `nn.Conv` a grouped convolution (`unrolled_under_vmap`)."""
+
+    features: int
+    kernel_size: int
+    stride: int = 2
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, pad, cin = self.kernel_size, self.kernel_size // 2, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (k, k, cin, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        x, kernel, bias = (a.astype(self.dtype) for a in (x, kernel, bias))
+        # (N, H', W', C_in * k * k), the feature axis ordered (C_in, kh, kw); a copy, so the
+        # highest precision keeps float32 inputs exact (TF32 would round them)
+        patches = jax.lax.conv_general_dilated_patches(
+            x, (k, k), (self.stride, self.stride), ((pad, pad), (pad, pad)),
+            dimension_numbers=("NHWC", "OIHW", "NHWC"), precision=jax.lax.Precision.HIGHEST)
+        weights = jnp.transpose(kernel, (2, 0, 1, 3)).reshape(cin * k * k, self.features)
+        return patches @ weights + bias
+
+
+CONV_IMPLS = ("conv", "patches")  # Encoder.conv_impl
+SEED_CONVS = ("none", "unrolled", "patches")  # Networks.seed_conv
+
+
 class Encoder(nn.Module):
     channels: tuple[int, ...]
     latent_size: int
     dtype: jnp.dtype = jnp.float32  # compute dtype of the convs and the projection
     kernel_size: int = 5  # Table II: 5 x 5
+    conv_impl: str = "conv"  # CONV_IMPLS: nn.Conv, or PatchConv (the same parameters)
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         """image: uint8 (..., 3, H, W, 3), three frames oldest first -> z (..., latent)."""
+        if self.conv_impl not in CONV_IMPLS:
+            raise ValueError(f"Encoder.conv_impl={self.conv_impl!r} is invalid; allowed: "
+                             + ", ".join(CONV_IMPLS))
         lead = image.shape[:-4]
         f, h, w, c = image.shape[-4:]
         x = image.reshape((-1, f, h, w, c)).astype(self.dtype) / 255.0
         x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, f * c))  # frames as channels
         k = self.kernel_size
-        for ch in self.channels:
-            x = nn.leaky_relu(nn.Conv(ch, (k, k), strides=(2, 2), padding=k // 2,
-                                      dtype=self.dtype)(x))
+        for i, ch in enumerate(self.channels):
+            name = f"Conv_{i}"  # nn.Conv's own name in this loop, for both implementations
+            conv = (nn.Conv(ch, (k, k), strides=(2, 2), padding=k // 2, dtype=self.dtype,
+                            name=name) if self.conv_impl == "conv"
+                    else PatchConv(ch, k, 2, self.dtype, name=name))
+            x = nn.leaky_relu(conv(x))
         x = x.reshape((x.shape[0], -1))
         x = nn.Dense(self.latent_size, dtype=self.dtype)(x).astype(jnp.float32)
         z = nn.tanh(nn.LayerNorm()(x))
@@ -213,14 +253,23 @@ class Networks(struct.PyTreeNode):
     actor: Actor = struct.field(pytree_node=False)
     critic: CriticEnsemble = struct.field(pytree_node=False)
     state_indices: tuple[int, ...] = struct.field(pytree_node=False)
-    unroll_seeds: bool = struct.field(pytree_node=False, default=False)
+    # how a vmap over seeds (several parameter sets) runs the encoder: SEED_CONVS
+    seed_conv: str = struct.field(pytree_node=False, default="none")
 
     def encode(self, encoder_params, image) -> jax.Array:
-        """z of the images, (..., 3, H, W, 3) uint8 -> (..., latent). With `unroll_seeds`, a
-        vmap over seeds (several parameter sets) runs one plain encoder per seed
-        (`unrolled_under_vmap`) instead of grouped convolutions."""
-        if not self.unroll_seeds:
+        """z of the images, (..., 3, H, W, 3) uint8 -> (..., latent). `seed_conv` says how a
+        vmap over seeds runs the convolutions: "none", JAX's rule (grouped convolutions; one
+        seed's program); "unrolled", one plain encoder per seed (`unrolled_under_vmap`);
+        "patches", the encoder's convolutions as patches times kernels (`PatchConv`), which
+        batch over seeds as batched matmuls. All three compute the same function of the same
+        parameters."""
+        if self.seed_conv == "none":
             return self.encoder.apply(encoder_params, image)
+        if self.seed_conv == "patches":
+            return self.encoder.clone(conv_impl="patches").apply(encoder_params, image)
+        if self.seed_conv != "unrolled":
+            raise ValueError(f"Networks.seed_conv={self.seed_conv!r} is invalid; allowed: "
+                             + ", ".join(SEED_CONVS))
         x = image.astype(self.encoder.dtype)  # the differentiable input of the custom VJP
         return _unrolled_encoders(self.encoder)(encoder_params, x)
 
@@ -261,10 +310,10 @@ def _unrolled_encoders(encoder: Encoder):
 
 def make_networks(channels, latent_size, hidden_sizes, action_size=2,
                   state_indices=(0, 1), encoder_dtype="float32", kernel_size=5,
-                  unroll_seeds=False) -> Networks:
+                  seed_conv="none") -> Networks:
     return Networks(encoder=Encoder(tuple(channels), latent_size, jnp.dtype(encoder_dtype),
                                     kernel_size),
-                    unroll_seeds=unroll_seeds,
+                    seed_conv=seed_conv,
                     actor=Actor(tuple(hidden_sizes), action_size),
                     critic=CriticEnsemble(tuple(hidden_sizes)),
                     state_indices=tuple(state_indices))

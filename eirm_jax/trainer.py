@@ -120,12 +120,12 @@ class Trainer:
         self.vec = None if len(sizes) == 1 else envs.SceneGroups(self.scene_envs, sizes)
         self.base_env = self.scene_envs[0]  # what the scenes share: the task config, regimes
         self.state_size = envs.STATE_SIZE
-        # several seeds are one vmapped program: their encoders run as a loop of plain
-        # convolutions (eirm_jax.networks.unrolled_under_vmap), not as grouped ones
+        # several seeds are one vmapped program: their encoders' convolutions run as
+        # --seed-conv says (eirm_jax.networks.Networks.encode), not as grouped convolutions
         self.nets = make_networks(c.channels, c.latent_size, c.hidden_sizes, ACTION_SIZE,
                                   state_indices=envs.nav_env.GOAL_FEATURES,
                                   encoder_dtype=c.encoder_dtype, kernel_size=c.kernel_size,
-                                  unroll_seeds=len(c.seed_list) > 1)
+                                  seed_conv=c.seed_conv if len(c.seed_list) > 1 else "none")
         self.target_entropy = -float(ACTION_SIZE)
         adam = ((lambda lr: optax.flatten(optax.adam(lr))) if c.flat_optimizer
                 else optax.adam)  # --flat-optimizer: one flat vector per optimiser

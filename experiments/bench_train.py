@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from eirm_jax.config import TrainConfig, resolve  # noqa: E402
+from eirm_jax.config import SEED_CONVS, TrainConfig, resolve  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
@@ -67,7 +67,7 @@ def update_flops(trainer):
 
 def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None,
           encoder_dtype="float32", batch_size=None, seeds=1, n_step=3, profile_dir=None,
-          flat_optimizer=False, save=None):
+          flat_optimizer=False, save=None, seed_conv="unrolled"):
     """One configuration's row. `save(row)`, if given, is called with the timed row before its
     FLOP count (`update_flops` traces and lowers the update once more, up to twice on a GPU), so
     that a time box ending there keeps the timings."""
@@ -77,7 +77,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
         updates_per_iteration=max(1, int(round(num_envs * utd))), warmup_steps=0,
         encoder_dtype=encoder_dtype, total_steps=iterations * num_envs * chunks,
         batch_size=batch_size, n_step=n_step, out="/tmp/bench_train",
-        flat_optimizer=flat_optimizer,
+        flat_optimizer=flat_optimizer, seed_conv=seed_conv,
         seeds=",".join(str(i) for i in range(seeds)) if seeds > 1 else None),
         jax.default_backend())
     trainer = Trainer(cfg)
@@ -113,6 +113,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
                * seeds / t,
                compile_chunk_s=t_compile, init_s=t_init, critic_loss_finite=bool(np.isfinite(loss)),
                devices=devices or 1, encoder_dtype=encoder_dtype, flat_optimizer=flat_optimizer,
+               seed_conv=seed_conv if seeds > 1 else "none",
                device=jax.devices()[0].device_kind)
     # what the learner's rate means in arithmetic: FLOPs per update x updates/s, all seeds
     if save is not None:
@@ -195,6 +196,10 @@ def main(argv=None):
     p.add_argument("--seeds", default="1", help="comma-separated seed counts (vmapped)")
     p.add_argument("--flat-optimizer", action="store_true",
                    help="each Adam over one flat parameter vector (TrainConfig.flat_optimizer)")
+    p.add_argument("--seed-conv", default="unrolled",
+                   help="how several vmapped seeds run their encoders' convolutions "
+                        "(TrainConfig.seed_conv), comma-separated: unrolled, patches; rows of "
+                        "one seed run plain convolutions and are timed once")
     p.add_argument("--json", default=None)
     p.add_argument("--devices", type=int, default=None,
                    help="shard over this many devices (multi-GPU scaling); default: unsharded")
@@ -216,6 +221,10 @@ def main(argv=None):
             with open(args.json, "w") as f:
                 json.dump(row, f, indent=1)
         return
+    conv_impls = args.seed_conv.split(",")
+    bad = [c for c in conv_impls if c not in SEED_CONVS]
+    if bad:
+        p.error(f"--seed-conv={bad[0]!r} is invalid; allowed: " + ", ".join(SEED_CONVS))
     rows = []
 
     def save(row):  # the finished rows and this one, rewritten whole
@@ -229,21 +238,24 @@ def main(argv=None):
                 for utd in [float(u) for u in args.utd.split(",")]:
                     for batch in [int(b) for b in args.batch_size.split(",")]:
                         for seeds in [int(k) for k in args.seeds.split(",")]:
-                            row = bench(algo, n, args.iterations, args.chunks, args.height,
-                                        args.width, args.scene, utd, args.devices, dtype, batch,
-                                        seeds, profile_dir=args.profile,
-                                        flat_optimizer=args.flat_optimizer, save=save)
-                            save(row)
-                            rows.append(row)
-                            print(json.dumps(row), flush=True)
-    print("\n| algo | envs | HxW | encoder | flat opt | seeds | batch | updates/iter | env steps/s "
+                            for conv in (conv_impls if seeds > 1 else conv_impls[:1]):
+                                row = bench(algo, n, args.iterations, args.chunks,
+                                            args.height, args.width, args.scene, utd,
+                                            args.devices, dtype, batch, seeds,
+                                            profile_dir=args.profile,
+                                            flat_optimizer=args.flat_optimizer, save=save,
+                                            seed_conv=conv)
+                                save(row)
+                                rows.append(row)
+                                print(json.dumps(row), flush=True)
+    print("\n| algo | envs | HxW | encoder | flat opt | seeds | seed conv | batch | updates/iter | env steps/s "
           "| updates/s | gradient samples/s | learner TFLOP/s | compile (s) | act latency |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         tflops = "-" if r["learner_tflop_per_s"] is None else f"{r['learner_tflop_per_s']:.1f}"
         print(f"| {r['algo']} | {r['num_envs']} | {r['height']}x{r['width']} | "
               f"{r['encoder_dtype']} | {'yes' if r['flat_optimizer'] else 'no'} | "
-              f"{r['seeds']} | {r['batch_size']} | "
+              f"{r['seeds']} | {r.get('seed_conv', '-')} | {r['batch_size']} | "
               f"{r['updates_per_iteration']} | "
               f"{r['env_steps_per_s']:,.0f} | {r['updates_per_s']:,.0f} | "
               f"{r['gradient_samples_per_s']:,.0f} | {tflops} | "

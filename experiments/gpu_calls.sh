@@ -11,6 +11,7 @@
 #     bash experiments/gpu_calls.sh bench        # issue 12: env step, learner (act: session 5)
 #     bash experiments/gpu_calls.sh camera_env   # issue 12: the cameras and the env at 4,096 envs
 #     bash experiments/gpu_calls.sh learner_sweep  # issue 12: cameras, env step, learner sweep, profiles
+#     bash experiments/gpu_calls.sh seeds_sweep    # issue 12: the learner, seeds' convolutions both ways
 #     bash experiments/gpu_calls.sh short12        # issue 12: learner_sweep cut to about 6 minutes
 #     bash experiments/gpu_calls.sh h100_rows      # issue 12: short12 without the learner (4 min)
 #     bash experiments/gpu_calls.sh h100_min       # issue 12: the fused camera and env step only
@@ -322,6 +323,31 @@ learner_sweep)
       --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
+seeds_sweep)
+  # issue 12 item 3, about 9 minutes: the learner at the paper's networks and 128 x 160
+  # (bfloat16 encoder, 64 envs, 64 updates per iteration) with the seeds' convolutions both
+  # ways (TrainConfig.seed_conv: unrolled, one plain convolution per seed, against patches,
+  # batched over the seeds as batched matmuls): batch 32 with 1 and 3 seeds, batch 256 and
+  # 1,024 with 1 and 3, a profiled chunk of 3 seeds at batch 32; every row merged into
+  # $OUT/bench_train_seeds.json as its process ends
+  {
+    export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
+    mkdir -p /tmp/bt
+    rows() {  # $1 time box (s), $2 name, $3 batch sizes, $4 seeds, $5 seed convs, $6.. flags
+      local box=$1 name=$2 batch=$3 seeds=$4 conv=$5; shift 5
+      echo "== bench_train $name: batch $batch, seeds $seeds, seed conv $conv"
+      timeout "$box" python experiments/bench_train.py --algos eirm --num-envs 64 \
+        --iterations 2 --chunks 2 --batch-size "$batch" --seeds "$seeds" --seed-conv "$conv" \
+        --encoder-dtype bfloat16 --json "/tmp/bt/$name.json" "$@"
+      python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/bt/*.json')) for r in json.load(open(f))], open('$OUT/bench_train_seeds.json','w'), indent=1)"
+    }
+    rows 190 a_b32 32 1,3 unrolled,patches
+    rows 130 b_b256 256 1,3 patches
+    rows 80 c_b32_profile 32 3 patches --profile /tmp/prof
+    rows 70 d_b1024 1024 1 unrolled
+    rows 90 e_b1024_s3 1024 3 patches
+  } > "$OUT/log.txt" 2>&1
+  ;;
 short12)
   # `learner_sweep` cut to about 6 minutes for a nearly spent device budget: `h100_rows`, then
   # the learner at batch 32 with 1 and 3 seeds
@@ -420,7 +446,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 learner_sweep|short12|h100_rows|h100_min|camera_sweep|scenes_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
+  echo "usage: $0 learner_sweep|seeds_sweep|short12|h100_rows|h100_min|camera_sweep|scenes_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"

@@ -114,3 +114,14 @@ def test_process_flags_are_refused_in_one_line():
         with pytest.raises(ValueError) as e:
             validate(TrainConfig(**fields))
         assert message in str(e.value) and "\n" not in str(e.value), (fields, str(e.value))
+
+
+def test_bad_seed_conv_is_refused_in_one_line():
+    import pytest
+
+    from eirm_jax.config import SEED_CONVS, validate
+
+    assert SEED_CONVS == ("unrolled", "patches")
+    validate(TrainConfig(seeds="0,1", seed_conv="patches"))
+    with pytest.raises(ValueError, match="--seed-conv='grouped'.*allowed: unrolled, patches"):
+        validate(TrainConfig(seeds="0,1", seed_conv="grouped"))

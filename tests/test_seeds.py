@@ -1,12 +1,16 @@
 """Seeds as a vmap axis: a program of two vmapped seeds gives each seed the metrics of its own
-single-seed program. With several seeds the encoder runs as a loop of plain convolutions under
-vmap (eirm_jax.networks.unrolled_under_vmap); this checks that the loop, its custom VJP and the
-rest of the vmapped iteration compute what the single-seed program computes."""
+single-seed program. With several seeds the encoder's convolutions run as --seed-conv says: a
+loop of plain convolutions under vmap (eirm_jax.networks.unrolled_under_vmap) or patches times
+kernels batched over the seeds (eirm_jax.networks.PatchConv); this checks that each, its
+gradients and the rest of the vmapped iteration compute what the single-seed program computes."""
+
+import functools
 
 import jax
 import numpy as np
+import pytest
 
-from eirm_jax.config import TrainConfig, resolve
+from eirm_jax.config import SEED_CONVS, TrainConfig, resolve
 from eirm_jax.trainer import build
 from eirm_jax.trainer import Trainer
 
@@ -17,21 +21,24 @@ CONFIG = dict(scene="office", algo="eirm", noise="normal", inject="off", image_h
               channels=(4, 4, 4), total_steps=24, out="unused")
 
 
-def _metrics(seeds):
-    """Each seed's metrics of one chunk of the program of all `seeds`, vmapped."""
-    cfg, _ = resolve(TrainConfig(seeds=",".join(map(str, seeds)), **CONFIG), "cpu")
+def _metrics(seeds, seed_conv):
+    """Each seed's metrics of one chunk of the program of all `seeds`, vmapped, the encoders'
+    convolutions run as `seed_conv` says."""
+    cfg, _ = resolve(TrainConfig(seeds=",".join(map(str, seeds)), seed_conv=seed_conv,
+                                 **CONFIG), "cpu")
     trainer = Trainer(cfg)
-    assert trainer.nets.unroll_seeds
+    assert trainer.nets.seed_conv == seed_conv
     init, chunk, keys, _ = build(trainer, seeds, 1)
     _, metrics = chunk(init(keys))
     return {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
 
 
+@functools.lru_cache(maxsize=None)
 def _single_seed_metrics(seeds):
     """Each seed's metrics of one chunk of the single-seed program (the seed is its key)."""
     cfg, _ = resolve(TrainConfig(**CONFIG), "cpu")
     trainer = Trainer(cfg)
-    assert not trainer.nets.unroll_seeds
+    assert trainer.nets.seed_conv == "none"
     init, chunk, _, _ = build(trainer, (0,), 1)  # one compilation serves every seed
     out = []
     for seed in seeds:
@@ -41,13 +48,49 @@ def _single_seed_metrics(seeds):
     return out
 
 
-def test_vmapped_seeds_match_single_seed_programs():
-    both = _metrics((0, 1))
+@pytest.mark.parametrize("seed_conv", SEED_CONVS)
+def test_vmapped_seeds_match_single_seed_programs(seed_conv):
+    both = _metrics((0, 1), seed_conv)
     for seed, single in enumerate(_single_seed_metrics((0, 1))):
         for key, ref in single.items():
             got = both[key][seed]
             scale = np.abs(ref) + 1e-3
             worst = float(np.max(np.abs(got - ref) / scale))
-            assert worst < 1e-3, (seed, key, worst)
+            assert worst < 1e-3, (seed_conv, seed, key, worst)
     # the two seeds differ: the test compares distinct programs' results
     assert not np.allclose(both["loss/critic"][0], both["loss/critic"][1])
+
+
+@pytest.mark.parametrize("kernel_size", (3, 5))
+def test_patch_conv_encoder_is_the_conv_encoder(kernel_size):
+    """PatchConv (patches times kernel) against nn.Conv: the same parameters, z and parameter
+    gradients, vmapped over two parameter sets as seeds are, at an odd image size."""
+    from eirm_jax.networks import Encoder
+
+    images = jax.random.randint(jax.random.PRNGKey(0), (2, 3, 3, 11, 14, 3), 0, 256
+                                ).astype(np.uint8)
+    conv = Encoder((4, 6, 5), 7, kernel_size=kernel_size)
+    patches = conv.clone(conv_impl="patches")
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    params = jax.vmap(conv.init, in_axes=(0, None))(keys, images[0])
+    same_init = jax.vmap(patches.init, in_axes=(0, None))(keys, images[0])
+    assert jax.tree.all(jax.tree.map(np.array_equal, params, same_init))
+
+    def loss(enc, p, x):
+        return (enc.apply(p, x) ** 2).sum()
+
+    for fn in (lambda e, p, x: e.apply(p, x), jax.grad(loss, argnums=1)):
+        ref = jax.vmap(functools.partial(fn, conv))(params, images)
+        got = jax.vmap(functools.partial(fn, patches))(params, images)
+        for r, g in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+            np.testing.assert_allclose(g, r, rtol=2e-4, atol=2e-5)
+    z = jax.vmap(conv.apply)(params, images)
+    assert not np.allclose(z[0], z[1])  # two distinct parameter sets
+
+
+def test_bad_conv_impl_is_refused():
+    from eirm_jax.networks import Encoder
+
+    image = np.zeros((1, 3, 8, 10, 3), np.uint8)
+    with pytest.raises(ValueError, match="conv_impl='im2col'.*allowed: conv, patches"):
+        Encoder((4,), 3, conv_impl="im2col").init(jax.random.PRNGKey(0), image)
