@@ -248,8 +248,9 @@ def main(argv=None):
                                 save(row)
                                 rows.append(row)
                                 print(json.dumps(row), flush=True)
-    print("\n| algo | envs | HxW | encoder | flat opt | seeds | seed conv | batch | updates/iter | env steps/s "
-          "| updates/s | gradient samples/s | learner TFLOP/s | compile (s) | act latency |")
+    print("\n| algo | envs | HxW | encoder | flat opt | seeds | seed conv | batch | updates/iter "
+          "| env steps/s | updates/s | gradient samples/s | learner TFLOP/s | compile (s) "
+          "| act latency |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         tflops = "-" if r["learner_tflop_per_s"] is None else f"{r['learner_tflop_per_s']:.1f}"
