@@ -30,12 +30,12 @@ CPU_PRESET = dict(image_height=16, image_width=20, num_envs=8, total_steps=30_00
                   iterations_per_chunk=50, channels=(16, 32, 32),
                   latent_size=64, hidden_sizes=(256, 128), model_hidden=(128, 128),
                   encoder_dtype="float32", kernel_size=3, batch_size=64, buffer_size=20_000,
-                  warmup_steps=1000)
+                  warmup_steps=1000, seed_conv="patches")
 GPU_PRESET = dict(image_height=128, image_width=160, num_envs=64, total_steps=200_000,
                   iterations_per_chunk=50, channels=(32, 64, 128), latent_size=256,
                   hidden_sizes=(512, 256), model_hidden=(200, 200, 200),
                   encoder_dtype="bfloat16", kernel_size=5, batch_size=256, buffer_size=100_000,
-                  warmup_steps=5000)
+                  warmup_steps=5000, seed_conv="unrolled")
 # The shield's fixed fallback actions (TrainConfig.shield_fallbacks), in the policy's [-1, 1]^2
 # (v = (a0 + 1) / 2 * 1.2 m/s, w = a1 * 2 rad/s): stop; creep straight ahead at 0.06 m/s; turn
 # in place at 1 rad/s to the left and to the right.
@@ -206,12 +206,13 @@ class TrainConfig:
     """Compute dtype of the encoder's convolutions and projection: float32 or bfloat16
     (parameters, gradients, optimiser states and everything after the layer norm stay float32);
     default bfloat16 on a GPU (1.4x the training rate on an H100), float32 on CPU."""
-    seed_conv: str = "unrolled"
+    seed_conv: Optional[str] = None
     """How a program of several vmapped seeds runs its encoders' convolutions: "unrolled" (one
     plain convolution per seed, one after another) or "patches" (each convolution as its
     patches times the kernel, batched over the seeds as one batched matmul). The same
-    function; which is faster is measured by experiments/bench_train.py --seed-conv. One
-    seed's program always runs plain convolutions."""
+    function; experiments/bench_train.py --seed-conv times both. Default patches on CPU (3
+    seeds at the CPU preset: 1.1x one seed's time, against 2.8x unrolled), unrolled on a GPU
+    (until measured there). One seed's program always runs plain convolutions."""
     flat_optimizer: bool = False
     """Run each Adam optimiser over one flat vector of its parameters (optax.flatten): a few large
     elementwise kernels per update in place of several per parameter array, the same arithmetic
@@ -292,6 +293,8 @@ class TrainConfig:
         unknown = sorted(set(raw) - known)
         if unknown:
             raise ValueError(f"config.json has unknown fields {unknown}")
+        # configs written before seed_conv existed ran their seeds unrolled (the same function)
+        raw.setdefault("seed_conv", "unrolled")
         for f in dataclasses.fields(cls):
             if isinstance(raw.get(f.name), list):
                 raw[f.name] = tuple(raw[f.name])
@@ -403,7 +406,7 @@ def validate(c: TrainConfig) -> None:
         refuse("beta_init", c.beta_init, ">= 0")
     if c.ensemble_size < 2:
         refuse("ensemble_size", c.ensemble_size, ">= 2")
-    if c.seed_conv not in SEED_CONVS:
+    if c.seed_conv not in (None, *SEED_CONVS):
         refuse("seed_conv", c.seed_conv, ", ".join(SEED_CONVS))
     if c.shield_fallbacks not in SHIELD_FALLBACKS:
         refuse("shield_fallbacks", c.shield_fallbacks, ", ".join(SHIELD_FALLBACKS))

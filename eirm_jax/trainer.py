@@ -96,7 +96,8 @@ class Trainer:
                                   "updates_per_iteration", "iterations_per_chunk", "channels",
                                   "latent_size", "hidden_sizes", "model_hidden", "alert_limit",
                                   "shield", "encoder_dtype", "real_ratio", "batch_size",
-                                  "buffer_size", "warmup_steps", "augment_pad", "kernel_size")
+                                  "buffer_size", "warmup_steps", "augment_pad", "kernel_size",
+                                  "seed_conv")
                       if getattr(config, f) is None]
         if unresolved:
             raise ValueError(f"Trainer needs a resolved config (eirm_jax.config.resolve); "

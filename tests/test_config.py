@@ -13,6 +13,7 @@ def test_resolved_defaults():
         cpu, notes = resolve(TrainConfig(algo=algo), "cpu")
         gpu, _ = resolve(TrainConfig(algo=algo), "gpu")
         assert cpu.encoder_dtype == "float32" and gpu.encoder_dtype == "bfloat16"
+        assert (cpu.seed_conv, gpu.seed_conv) == ("patches", "unrolled")
         assert any("CPU preset" in n for n in notes)
         # only mbpo trains its actor-critic on model rollouts by default
         assert gpu.real_ratio == (0.9 if algo == "mbpo" else 1.0)
@@ -123,5 +124,7 @@ def test_bad_seed_conv_is_refused_in_one_line():
 
     assert SEED_CONVS == ("unrolled", "patches")
     validate(TrainConfig(seeds="0,1", seed_conv="patches"))
+    # a config.json written before the field existed: its seeds ran unrolled
+    assert TrainConfig.from_dict({"scene": "office"}).seed_conv == "unrolled"
     with pytest.raises(ValueError, match="--seed-conv='grouped'.*allowed: unrolled, patches"):
         validate(TrainConfig(seeds="0,1", seed_conv="grouped"))
