@@ -30,15 +30,16 @@ CPU_PRESET = dict(image_height=16, image_width=20, num_envs=8, total_steps=30_00
                   iterations_per_chunk=50, channels=(16, 32, 32),
                   latent_size=64, hidden_sizes=(256, 128), model_hidden=(128, 128),
                   encoder_dtype="float32", kernel_size=3, batch_size=64, buffer_size=20_000,
-                  warmup_steps=1000, seed_conv="patches")
+                  warmup_steps=1000, conv_impl="patches", seed_conv="patches")
 GPU_PRESET = dict(image_height=128, image_width=160, num_envs=64, total_steps=200_000,
                   iterations_per_chunk=50, channels=(32, 64, 128), latent_size=256,
                   hidden_sizes=(512, 256), model_hidden=(200, 200, 200),
                   encoder_dtype="bfloat16", kernel_size=5, batch_size=256, buffer_size=100_000,
-                  warmup_steps=5000, seed_conv="unrolled")
+                  warmup_steps=5000, conv_impl="conv", seed_conv="unrolled")
 # The shield's fixed fallback actions (TrainConfig.shield_fallbacks), in the policy's [-1, 1]^2
 # (v = (a0 + 1) / 2 * 1.2 m/s, w = a1 * 2 rad/s): stop; creep straight ahead at 0.06 m/s; turn
 # in place at 1 rad/s to the left and to the right.
+CONV_IMPLS = ("conv", "patches")  # TrainConfig.conv_impl (networks.Encoder.conv_impl)
 SEED_CONVS = ("unrolled", "patches")  # TrainConfig.seed_conv
 SHIELD_FALLBACKS = {"none": (), "brake": ((-1.0, 0.0), (-0.9, 0.0), (-1.0, 0.5), (-1.0, -0.5))}
 # Actor-critic updates per env step when --updates-per-iteration is unset (the update-to-data
@@ -206,6 +207,12 @@ class TrainConfig:
     """Compute dtype of the encoder's convolutions and projection: float32 or bfloat16
     (parameters, gradients, optimiser states and everything after the layer norm stay float32);
     default bfloat16 on a GPU (1.4x the training rate on an H100), float32 on CPU."""
+    conv_impl: Optional[str] = None
+    """How the encoder computes its convolutions: "conv" (the backend's convolution: cuDNN on
+    a GPU) or "patches" (the patches times the kernel as one matmul, networks.PatchConv). The
+    same function of the same parameters, so checkpoints move between the two. Default patches
+    on CPU (2.4x the updates/s of XLA's CPU convolution at the CPU preset, one seed), conv on a
+    GPU."""
     seed_conv: Optional[str] = None
     """How a program of several vmapped seeds runs its encoders' convolutions: "unrolled" (one
     plain convolution per seed, one after another) or "patches" (each convolution as its
@@ -293,8 +300,10 @@ class TrainConfig:
         unknown = sorted(set(raw) - known)
         if unknown:
             raise ValueError(f"config.json has unknown fields {unknown}")
-        # configs written before seed_conv existed ran their seeds unrolled (the same function)
+        # configs written before these fields existed ran plain convolutions, their seeds
+        # unrolled (the same function either way)
         raw.setdefault("seed_conv", "unrolled")
+        raw.setdefault("conv_impl", "conv")
         for f in dataclasses.fields(cls):
             if isinstance(raw.get(f.name), list):
                 raw[f.name] = tuple(raw[f.name])
@@ -406,6 +415,8 @@ def validate(c: TrainConfig) -> None:
         refuse("beta_init", c.beta_init, ">= 0")
     if c.ensemble_size < 2:
         refuse("ensemble_size", c.ensemble_size, ">= 2")
+    if c.conv_impl not in (None, *CONV_IMPLS):
+        refuse("conv_impl", c.conv_impl, ", ".join(CONV_IMPLS))
     if c.seed_conv not in (None, *SEED_CONVS):
         refuse("seed_conv", c.seed_conv, ", ".join(SEED_CONVS))
     if c.shield_fallbacks not in SHIELD_FALLBACKS:

@@ -27,6 +27,9 @@ import jax.numpy as jnp
 from flax import struct
 from jax.custom_batching import custom_vmap
 
+from eirm_jax import config
+from eirm_jax.config import CONV_IMPLS
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -59,8 +62,7 @@ class PatchConv(nn.Module):
         return patches @ weights + bias
 
 
-CONV_IMPLS = ("conv", "patches")  # Encoder.conv_impl
-SEED_CONVS = ("none", "unrolled", "patches")  # Networks.seed_conv
+SEED_CONVS = ("none", *config.SEED_CONVS)  # Networks.seed_conv; none: one seed's program
 
 
 class Encoder(nn.Module):
@@ -68,7 +70,7 @@ class Encoder(nn.Module):
     latent_size: int
     dtype: jnp.dtype = jnp.float32  # compute dtype of the convs and the projection
     kernel_size: int = 5  # Table II: 5 x 5
-    conv_impl: str = "conv"  # CONV_IMPLS: nn.Conv, or PatchConv (the same parameters)
+    conv_impl: str = "conv"  # CONV_IMPLS (config.py): nn.Conv, or PatchConv (the same parameters)
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
@@ -310,9 +312,9 @@ def _unrolled_encoders(encoder: Encoder):
 
 def make_networks(channels, latent_size, hidden_sizes, action_size=2,
                   state_indices=(0, 1), encoder_dtype="float32", kernel_size=5,
-                  seed_conv="none") -> Networks:
+                  seed_conv="none", conv_impl="conv") -> Networks:
     return Networks(encoder=Encoder(tuple(channels), latent_size, jnp.dtype(encoder_dtype),
-                                    kernel_size),
+                                    kernel_size, conv_impl),
                     seed_conv=seed_conv,
                     actor=Actor(tuple(hidden_sizes), action_size),
                     critic=CriticEnsemble(tuple(hidden_sizes)),

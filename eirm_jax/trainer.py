@@ -97,7 +97,7 @@ class Trainer:
                                   "latent_size", "hidden_sizes", "model_hidden", "alert_limit",
                                   "shield", "encoder_dtype", "real_ratio", "batch_size",
                                   "buffer_size", "warmup_steps", "augment_pad", "kernel_size",
-                                  "seed_conv")
+                                  "seed_conv", "conv_impl")
                       if getattr(config, f) is None]
         if unresolved:
             raise ValueError(f"Trainer needs a resolved config (eirm_jax.config.resolve); "
@@ -126,7 +126,8 @@ class Trainer:
         self.nets = make_networks(c.channels, c.latent_size, c.hidden_sizes, ACTION_SIZE,
                                   state_indices=envs.nav_env.GOAL_FEATURES,
                                   encoder_dtype=c.encoder_dtype, kernel_size=c.kernel_size,
-                                  seed_conv=c.seed_conv if len(c.seed_list) > 1 else "none")
+                                  seed_conv=c.seed_conv if len(c.seed_list) > 1 else "none",
+                                  conv_impl=c.conv_impl)
         self.target_entropy = -float(ACTION_SIZE)
         adam = ((lambda lr: optax.flatten(optax.adam(lr))) if c.flat_optimizer
                 else optax.adam)  # --flat-optimizer: one flat vector per optimiser

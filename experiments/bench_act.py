@@ -36,7 +36,7 @@ import time
 import jax
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from eirm_jax.config import GPU_PRESET, TrainConfig, resolve  # noqa: E402
+from eirm_jax.config import CONV_IMPLS, GPU_PRESET, TrainConfig, resolve  # noqa: E402
 from eirm_jax.deploy import DeployedPolicy  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
@@ -45,11 +45,13 @@ PROFILED_CALLS = 10
 
 
 def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
-          scene: str = "office", profile_dir: str | None = None) -> list[dict]:
+          scene: str = "office", profile_dir: str | None = None,
+          conv_impl: str | None = None) -> list[dict]:
     net = {k: GPU_PRESET[k] for k in ("channels", "latent_size", "hidden_sizes", "model_hidden",
                                       "kernel_size")}
     cfg, _ = resolve(TrainConfig(scene=scene, algo=algo, num_envs=1, image_height=height,
                                  image_width=width, encoder_dtype=encoder_dtype,
+                                 conv_impl=conv_impl or GPU_PRESET["conv_impl"],
                                  buffer_size=64, batch_size=8, out="/tmp/bench_act", **net),
                      jax.default_backend())
     trainer = Trainer(cfg)
@@ -67,6 +69,7 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
 
     keys = [jax.random.PRNGKey(i) for i in range(calls)]
     base = dict(algo=algo, height=height, width=width, encoder_dtype=encoder_dtype,
+                conv_impl=cfg.conv_impl,
                 shield=bool(cfg.shield), shield_candidates=cfg.shield_candidates if cfg.shield
                 else 0, calls=calls, device=str(jax.devices()[0].device_kind),
                 backend=jax.default_backend(),
@@ -116,6 +119,10 @@ def main(argv=None):
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--encoder-dtype", default="float32,bfloat16")
+    p.add_argument("--conv-impl", default=None,
+                   help="the encoder's convolutions (TrainConfig.conv_impl), comma-separated: "
+                        "conv, patches; default the GPU preset's (conv), as a GPU-trained "
+                        "agent deploys")
     p.add_argument("--calls", type=int, default=500)
     p.add_argument("--json", default=None)
     p.add_argument("--profile", default=None, metavar="DIR",
@@ -126,21 +133,27 @@ def main(argv=None):
         from experiments.profiling import dump_hlo
 
         dump_hlo(os.path.join(args.profile, "hlo"))
+    impls = args.conv_impl.split(",") if args.conv_impl else [None]
+    bad = [c for c in impls if c not in (None, *CONV_IMPLS)]
+    if bad:
+        p.error(f"--conv-impl={bad[0]!r} is invalid; allowed: " + ", ".join(CONV_IMPLS))
     rows = []
     for algo in args.algos.split(","):
         for dtype in args.encoder_dtype.split(","):
-            for row in bench(algo, args.height, args.width, dtype, args.calls,
-                             profile_dir=args.profile):
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-            if args.json:
-                with open(args.json, "w") as f:
-                    json.dump(rows, f, indent=1)
-    print("\n| algo | image | encoder | shield (K) | parameters passed | act median | act p90 "
-          "| paper |")
-    print("|---|---|---|---|---|---|---|---|")
+            for conv in impls:
+                for row in bench(algo, args.height, args.width, dtype, args.calls,
+                                 profile_dir=args.profile, conv_impl=conv):
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+                if args.json:
+                    with open(args.json, "w") as f:
+                        json.dump(rows, f, indent=1)
+    print("\n| algo | image | encoder | convs | shield (K) | parameters passed | act median "
+          "| act p90 | paper |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['algo']} | {r['height']}x{r['width']} | {r['encoder_dtype']} | "
+              f"{r['conv_impl']} | "
               f"{r['shield_candidates'] or 'off'} | {r['variant']} | {r['act_ms_median']:.2f} ms | "
               f"{r['act_ms_p90']:.2f} ms | 2.85 ms |")
     print(f"device: {rows[0]['device']} ({rows[0]['backend']})")

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from eirm_jax.config import SEED_CONVS, TrainConfig, resolve  # noqa: E402
+from eirm_jax.config import CONV_IMPLS, SEED_CONVS, TrainConfig, resolve  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
@@ -67,7 +67,7 @@ def update_flops(trainer):
 
 def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices=None,
           encoder_dtype="float32", batch_size=None, seeds=1, n_step=3, profile_dir=None,
-          flat_optimizer=False, save=None, seed_conv="unrolled"):
+          flat_optimizer=False, save=None, seed_conv="unrolled", conv_impl=None):
     """One configuration's row. `save(row)`, if given, is called with the timed row before its
     FLOP count (`update_flops` traces and lowers the update once more, up to twice on a GPU), so
     that a time box ending there keeps the timings."""
@@ -77,7 +77,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
         updates_per_iteration=max(1, int(round(num_envs * utd))), warmup_steps=0,
         encoder_dtype=encoder_dtype, total_steps=iterations * num_envs * chunks,
         batch_size=batch_size, n_step=n_step, out="/tmp/bench_train",
-        flat_optimizer=flat_optimizer, seed_conv=seed_conv,
+        flat_optimizer=flat_optimizer, seed_conv=seed_conv, conv_impl=conv_impl,
         seeds=",".join(str(i) for i in range(seeds)) if seeds > 1 else None),
         jax.default_backend())
     trainer = Trainer(cfg)
@@ -113,7 +113,7 @@ def bench(algo, num_envs, iterations, chunks, height, width, scene, utd, devices
                * seeds / t,
                compile_chunk_s=t_compile, init_s=t_init, critic_loss_finite=bool(np.isfinite(loss)),
                devices=devices or 1, encoder_dtype=encoder_dtype, flat_optimizer=flat_optimizer,
-               seed_conv=seed_conv if seeds > 1 else "none",
+               seed_conv=seed_conv if seeds > 1 else "none", conv_impl=cfg.conv_impl,
                device=jax.devices()[0].device_kind)
     # what the learner's rate means in arithmetic: FLOPs per update x updates/s, all seeds
     if save is not None:
@@ -200,6 +200,9 @@ def main(argv=None):
                    help="how several vmapped seeds run their encoders' convolutions "
                         "(TrainConfig.seed_conv), comma-separated: unrolled, patches; rows of "
                         "one seed run plain convolutions and are timed once")
+    p.add_argument("--conv-impl", default=None, choices=CONV_IMPLS,
+                   help="how the encoder computes its convolutions (TrainConfig.conv_impl); "
+                        "default the backend's preset")
     p.add_argument("--json", default=None)
     p.add_argument("--devices", type=int, default=None,
                    help="shard over this many devices (multi-GPU scaling); default: unsharded")
@@ -244,7 +247,7 @@ def main(argv=None):
                                             args.devices, dtype, batch, seeds,
                                             profile_dir=args.profile,
                                             flat_optimizer=args.flat_optimizer, save=save,
-                                            seed_conv=conv)
+                                            seed_conv=conv, conv_impl=args.conv_impl)
                                 save(row)
                                 rows.append(row)
                                 print(json.dumps(row), flush=True)

@@ -14,6 +14,7 @@ def test_resolved_defaults():
         gpu, _ = resolve(TrainConfig(algo=algo), "gpu")
         assert cpu.encoder_dtype == "float32" and gpu.encoder_dtype == "bfloat16"
         assert (cpu.seed_conv, gpu.seed_conv) == ("patches", "unrolled")
+        assert (cpu.conv_impl, gpu.conv_impl) == ("patches", "conv")
         assert any("CPU preset" in n for n in notes)
         # only mbpo trains its actor-critic on model rollouts by default
         assert gpu.real_ratio == (0.9 if algo == "mbpo" else 1.0)
@@ -117,14 +118,17 @@ def test_process_flags_are_refused_in_one_line():
         assert message in str(e.value) and "\n" not in str(e.value), (fields, str(e.value))
 
 
-def test_bad_seed_conv_is_refused_in_one_line():
+def test_bad_convolution_choices_are_refused_in_one_line():
     import pytest
 
-    from eirm_jax.config import SEED_CONVS, validate
+    from eirm_jax.config import CONV_IMPLS, SEED_CONVS, validate
 
-    assert SEED_CONVS == ("unrolled", "patches")
-    validate(TrainConfig(seeds="0,1", seed_conv="patches"))
-    # a config.json written before the field existed: its seeds ran unrolled
-    assert TrainConfig.from_dict({"scene": "office"}).seed_conv == "unrolled"
+    assert SEED_CONVS == ("unrolled", "patches") and CONV_IMPLS == ("conv", "patches")
+    validate(TrainConfig(seeds="0,1", seed_conv="patches", conv_impl="conv"))
+    # a config.json written before the fields existed: plain convolutions, seeds unrolled
+    old = TrainConfig.from_dict({"scene": "office"})
+    assert (old.conv_impl, old.seed_conv) == ("conv", "unrolled")
     with pytest.raises(ValueError, match="--seed-conv='grouped'.*allowed: unrolled, patches"):
         validate(TrainConfig(seeds="0,1", seed_conv="grouped"))
+    with pytest.raises(ValueError, match="--conv-impl='fft'.*allowed: conv, patches"):
+        validate(TrainConfig(conv_impl="fft"))
