@@ -218,8 +218,8 @@ class TrainConfig:
     plain convolution per seed, one after another) or "patches" (each convolution as its
     patches times the kernel, batched over the seeds as one batched matmul). The same
     function; experiments/bench_train.py --seed-conv times both. Default patches on CPU (3
-    seeds at the CPU preset: 1.1x one seed's time, against 2.8x unrolled), unrolled on a GPU
-    (until measured there). One seed's program always runs plain convolutions."""
+    seeds at the CPU preset: 9.7k gradient samples/s, against 3.9k unrolled), unrolled on a
+    GPU (until measured there). One seed's program runs `conv_impl`'s convolutions."""
     flat_optimizer: bool = False
     """Run each Adam optimiser over one flat vector of its parameters (optax.flatten): a few large
     elementwise kernels per update in place of several per parameter array, the same arithmetic
