@@ -327,9 +327,10 @@ seeds_sweep)
   # issue 12 item 3, about 9 minutes: the learner at the paper's networks and 128 x 160
   # (bfloat16 encoder, 64 envs, 64 updates per iteration) with the seeds' convolutions both
   # ways (TrainConfig.seed_conv: unrolled, one plain convolution per seed, against patches,
-  # batched over the seeds as batched matmuls): batch 32 with 1 and 3 seeds, batch 256 and
-  # 1,024 with 1 and 3, a profiled chunk of 3 seeds at batch 32; every row merged into
-  # $OUT/bench_train_seeds.json as its process ends
+  # batched over the seeds as batched matmuls): batch 32 with 1 and 3 seeds, batch 256 with 1
+  # and 3, batch 1,024 with 1, a profiled chunk of 3 seeds at batch 32, one seed at batch 32
+  # with patches (--conv-impl), then batch 1,024 with 3 seeds if time is left; every row
+  # merged into $OUT/bench_train_seeds.json as its process ends
   {
     export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
     mkdir -p /tmp/bt
@@ -342,10 +343,11 @@ seeds_sweep)
       python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/bt/*.json')) for r in json.load(open(f))], open('$OUT/bench_train_seeds.json','w'), indent=1)"
     }
     rows 190 a_b32 32 1,3 unrolled,patches
-    rows 130 b_b256 256 1,3 patches
-    rows 80 c_b32_profile 32 3 patches --profile /tmp/prof
-    rows 70 d_b1024 1024 1 unrolled
-    rows 90 e_b1024_s3 1024 3 patches
+    rows 120 b_b256 256 1,3 patches
+    rows 70 c_b1024 1024 1 unrolled
+    rows 75 d_b32_profile 32 3 patches --profile /tmp/prof
+    rows 55 e_b32_one_seed_patches 32 1 unrolled --conv-impl patches
+    rows 90 f_b1024_s3 1024 3 patches
   } > "$OUT/log.txt" 2>&1
   ;;
 short12)
