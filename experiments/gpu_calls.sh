@@ -397,18 +397,20 @@ camera_sweep)
   } > "$OUT/log.txt" 2>&1
   ;;
 scenes_sweep)
-  # issue 12 item 1 on every registered scene, about 8 minutes: per scene, one process (80-s
-  # box) timing the fused camera, the reference camera and vmap(mjx.ray) (mjx.ray at 1,024 envs
-  # only) at 1,024 / 4,096 / 8,192 envs and 128 x 160 / 64 x 80, side by side with the ratios;
-  # the rows of every scene merged into $OUT/bench_render_scenes.json after each; the fusion
-  # autotuner off (as for `fused`)
+  # issue 12 item 1 on every registered scene, about 5 minutes: per scene, one process
+  # (SCENE_S-s box, default 50) timing the fused camera, the reference camera and
+  # vmap(mjx.ray) (mjx.ray at 1,024 envs only) at SCENE_ENVS envs (default 1,024 and 4,096) and
+  # SCENE_SIZES (default 128 x 160), side by side with the ratios (the office's full grid of
+  # envs and sizes is `camera_sweep`; SCENE_ENVS=1024,4096,8192 SCENE_SIZES=128x160,64x80
+  # SCENE_S=80 gives it on every scene in about 8 minutes); the rows of every scene merged into
+  # $OUT/bench_render_scenes.json after each; the fusion autotuner off (as for `fused`)
   {
     export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
     mkdir -p /tmp/sc
     for scene in office canteen maze maze_forward office_walls office_partitioned; do
-      echo "== bench_render $scene"; timeout 80 python experiments/bench_render.py \
-        --scenes $scene --num-envs 1024,4096,8192 --sizes 128x160,64x80 --mjx-ray-max-envs 1024 \
-        --methods camera,camera_fused,mjx.ray --json "/tmp/sc/$scene.json"
+      echo "== bench_render $scene"; timeout ${SCENE_S:-50} python experiments/bench_render.py \
+        --scenes $scene --num-envs ${SCENE_ENVS:-1024,4096} --sizes ${SCENE_SIZES:-128x160} \
+        --mjx-ray-max-envs 1024 --methods camera,camera_fused,mjx.ray --json "/tmp/sc/$scene.json"
       python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/sc/*.json')) for r in json.load(open(f))], open('$OUT/bench_render_scenes.json','w'), indent=1)"
     done
   } > "$OUT/log.txt" 2>&1
