@@ -6,16 +6,16 @@
 
 `Trainer.act` with `deterministic=True` (encoder, actor mean, and for the eirm family the
 monitor over the shield's K candidates and the shield's choice), as `python -m eirm_jax.evaluate`
-runs it, but with the agent's and the world model's parameters raveled into one vector each
-once, at construction, and unraveled inside the compiled program, where the slices fuse. A call
-then passes two parameter arrays instead of the pytrees' dozens (71 for eirm). On one H200 that
-is 0.34 ms a step against 0.47 ms (BENCHMARKS.md, issue 12: the step is host-bound, 0.145 ms of
-device work in 47 kernels). On a CPU the raveled step is slower, since the unravel
-copies the parameters there: eirm at 16 x 20 on 2 cores, 2.57 ms against 2.07 ms with the
-pytrees (session 9, `experiments/bench_act.py`), so a CPU robot is better served by a jitted
-`Trainer.act`. The program is compiled for the shapes
-of the example `obs` and `noise_model` given at construction (batch 1 for a robot); another
-shape is refused by name.
+runs it, with the agent's and the world model's parameters held by the policy and placed on the
+device once. The program is compiled for the shapes of the example `obs` and `noise_model` given
+at construction (batch 1 for a robot); another shape is refused by name.
+
+`ravel=True` passes the parameters as two raveled vectors instead of their pytrees (71 arrays
+for eirm), unraveled inside the program. It was faster on one H200 in session 9 (0.34 against
+0.47 ms), but slower in every later row: an H100 0.67 against 0.39 ms (session 14), an H200
+0.68 against 0.54 ms (session 19), and this project's 2-core CPU 24.1 against 6.45 ms at
+128 x 160 (session 20), where the unravel copies the parameters each call. So the pytrees are
+the default (BENCHMARKS.md, issue 12 item 4).
 """
 
 from __future__ import annotations
@@ -28,19 +28,27 @@ from jax.flatten_util import ravel_pytree
 
 
 class DeployedPolicy:
-    def __init__(self, trainer, params, model_params, obs, noise_model):
+    def __init__(self, trainer, params, model_params, obs, noise_model, ravel: bool = False):
         if trainer.model is not None and model_params is None:
             raise ValueError(f"algo {trainer.config.algo!r} monitors with its world model: "
                              "model_params are needed")
-        self.flat_params, unravel_p = ravel_pytree(params)
-        self.flat_model, unravel_m = ravel_pytree(model_params)
+        self.ravel = ravel
+        if ravel:
+            self.flat_params, unravel_p = ravel_pytree(params)
+            self.flat_model, unravel_m = ravel_pytree(model_params)
+            self.arguments = (self.flat_params, self.flat_model)
 
-        def step(fp, fm, o, n, k):
-            return trainer.test_action(unravel_p(fp), unravel_m(fm), o, n, k)
+            def step(fp, fm, o, n, k):
+                return trainer.test_action(unravel_p(fp), unravel_m(fm), o, n, k)
+        else:
+            self.arguments = jax.device_put((params, model_params))
+
+            def step(p, m, o, n, k):
+                return trainer.test_action(p, m, o, n, k)
 
         self._signature = _signature(obs, noise_model)
         self._names = _named(obs, noise_model)  # for the error message
-        self._step = jax.jit(step).lower(self.flat_params, self.flat_model, obs, noise_model,
+        self._step = jax.jit(step).lower(*self.arguments, obs, noise_model,
                                          jax.random.PRNGKey(0)).compile()
 
     def __call__(self, obs, noise_model, rng) -> jax.Array:
@@ -50,7 +58,7 @@ class DeployedPolicy:
             raise ValueError("the deployed step was compiled for "
                              + ", ".join(f"{k} {want.get(k)}" for k in bad)
                              + "; got " + ", ".join(f"{k} {got.get(k)}" for k in bad))
-        return self._step(self.flat_params, self.flat_model, obs, noise_model, rng)
+        return self._step(*self.arguments, obs, noise_model, rng)
 
 
 def _leaf(leaf) -> tuple:

@@ -11,16 +11,18 @@ initialised: latency does not depend on the weights. `jax.jit(...).lower(...).co
 then the median of `--calls` timed calls, each blocked until its action is ready. The paper's
 figure is 2.85 ms per step on its robot computer.
 
-Besides that row ("pytree": the parameters passed as their pytrees, dozens of arrays), each
-configuration is timed as "flat" (`eirm_jax.deploy.DeployedPolicy`, the library's deployed
-step: the agent's and the world model's parameters raveled into one vector each at
-construction, unraveled inside the compiled function, where the slices fuse; a deployed robot
-passes two arrays; its call's shape check is timed too) and "dispatch" (the flat signature with
-a trivial body: what calling a compiled function costs on this host, with no device work).
+Each configuration is timed three ways, each a call of a program compiled ahead of time:
+"pytree" (`eirm_jax.deploy.DeployedPolicy`, the library's deployed step: the parameters held as
+their pytrees, dozens of arrays, on the device; its call's shape check is timed too), "flat"
+(the same with `ravel=True`: the agent's and the world model's parameters raveled into one
+vector each at construction and unraveled inside the compiled function; a robot passes two
+arrays) and "dispatch" (the flat signature with a trivial body: what calling a compiled
+function costs on this host, with no device work).
 
-With `--profile DIR` the "flat" step is also traced over 10 calls (experiments.profiling): the
-device busy time and kernel launches per call and its top kernels, each named back to the
-source lines it was fused from, so that a step above its target shows where its time goes.
+With `--profile DIR` the default ("pytree") step is also traced over 10 calls
+(experiments.profiling): the device busy time and kernel launches per call and its top kernels,
+each named back to the source lines it was fused from, so that a step above its target shows
+where its time goes.
 """
 
 from __future__ import annotations
@@ -62,8 +64,6 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
     model = (trainer.model.init_train_state(k_model).params if trainer.model is not None
              else None)
 
-    act = trainer.test_action
-
     def dispatch_only(fp, fm, o, n, k):
         return fp[:2] + fm[:1].sum() + k[:1].astype(fp.dtype)  # sac: no model, fm empty
 
@@ -74,20 +74,21 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
                 else 0, calls=calls, device=str(jax.devices()[0].device_kind),
                 backend=jax.default_backend(),
                 param_arrays=len(jax.tree.leaves((params, model))))
-    t0 = time.perf_counter()  # the library's deployed step: its call, its shape check included
-    policy = DeployedPolicy(trainer, params, model, obs, noise_model)
-    deploy_compile_s = time.perf_counter() - t0
-    flat = (policy.flat_params, policy.flat_model)
     rows = []
+    policies, compile_times = {}, {}
+    for name, ravel in (("pytree", False), ("flat", True)):  # the library's deployed step
+        t0 = time.perf_counter()
+        policies[name] = DeployedPolicy(trainer, params, model, obs, noise_model, ravel=ravel)
+        compile_times[name] = time.perf_counter() - t0
+    flat = policies["flat"].arguments
     for name in ("pytree", "flat", "dispatch"):
         t0 = time.perf_counter()
-        if name == "flat":
-            call = functools.partial(policy, obs, noise_model)
+        if name in policies:  # its call, its shape check included
+            call = functools.partial(policies[name], obs, noise_model)
         else:
-            fn, ps = (act, (params, model)) if name == "pytree" else (dispatch_only, flat)
-            compiled = jax.jit(fn).lower(*ps, obs, noise_model, keys[0]).compile()
-            call = functools.partial(compiled, *ps, obs, noise_model)
-        compile_s = deploy_compile_s if name == "flat" else time.perf_counter() - t0
+            compiled = jax.jit(dispatch_only).lower(*flat, obs, noise_model, keys[0]).compile()
+            call = functools.partial(compiled, *flat, obs, noise_model)
+        compile_s = compile_times.get(name, time.perf_counter() - t0)
         jax.block_until_ready(call(keys[0]))
         lat = []
         for k in keys:
@@ -97,7 +98,7 @@ def bench(algo: str, height: int, width: int, encoder_dtype: str, calls: int,
         rows.append(dict(base, variant=name, act_ms_median=1e3 * statistics.median(lat),
                          act_ms_p90=1e3 * sorted(lat)[int(0.9 * len(lat))],
                          compile_s=compile_s))
-        if profile_dir and name == "flat":
+        if profile_dir and name == "pytree":  # the default deployed step
             from experiments.profiling import profile
 
             def repeated(k):
@@ -126,7 +127,7 @@ def main(argv=None):
     p.add_argument("--calls", type=int, default=500)
     p.add_argument("--json", default=None)
     p.add_argument("--profile", default=None, metavar="DIR",
-                   help=f"also trace {PROFILED_CALLS} calls of the flat step under DIR and "
+                   help=f"also trace {PROFILED_CALLS} calls of the default step under DIR and "
                         "report its top device kernels (XLA profiler)")
     args = p.parse_args(argv)
     if args.profile:  # before the first computation of this process

@@ -1,6 +1,7 @@
 """eirm_jax.deploy.DeployedPolicy, the deployed step: the action of Trainer.act's test protocol
-(deterministic, the shield over its candidates with the world model's monitor) from two raveled
-parameter vectors, compiled ahead of time; another observation shape is refused by name."""
+(deterministic, the shield over its candidates with the world model's monitor) from the
+parameters' pytrees or two raveled vectors, compiled ahead of time; another observation shape is
+refused by name."""
 
 import jax
 import numpy as np
@@ -23,14 +24,18 @@ def test_deployed_step_acts_as_trainer_act_and_refuses_other_shapes():
     obs, nm = ts.env.obs, ts.env.info["noise_model"]
     mp = ts.model.params
     policy = DeployedPolicy(trainer, ts.params, mp, obs, nm)
-    assert policy.flat_params.ndim == policy.flat_model.ndim == 1
+    raveled = DeployedPolicy(trainer, ts.params, mp, obs, nm, ravel=True)
+    assert raveled.flat_params.ndim == raveled.flat_model.ndim == 1
+    assert len(jax.tree.leaves(policy.arguments)) == len(jax.tree.leaves((ts.params, mp)))
     reference = jax.jit(lambda p, m, o, n, k: trainer.act(p, m, o, k, deterministic=True,
                                                           noise_model=n)[0])
     for i in range(3):
         k = jax.random.PRNGKey(i)
-        got, want = np.asarray(policy(obs, nm, k)), np.asarray(reference(ts.params, mp, obs, nm, k))
-        assert got.shape == (2, 2)
-        np.testing.assert_allclose(got, want, atol=1e-5)
+        want = np.asarray(reference(ts.params, mp, obs, nm, k))
+        for step in (policy, raveled):
+            got = np.asarray(step(obs, nm, k))
+            assert got.shape == (2, 2)
+            np.testing.assert_allclose(got, want, atol=1e-5)
     one = jax.tree.map(lambda x: x[:1], obs)
     with pytest.raises(ValueError, match=r"compiled for obs/image \(\(2, 3, 8, 10, 3\), 'uint8'\)"
                                          r".*; got obs/image \(\(1, 3, 8, 10, 3\), 'uint8'\)"):
