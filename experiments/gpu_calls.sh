@@ -14,7 +14,7 @@
 #     bash experiments/gpu_calls.sh seeds_sweep    # issue 12: the learner, seeds' convolutions both ways
 #     bash experiments/gpu_calls.sh short12        # issue 12: learner_sweep cut to about 6 minutes
 #     bash experiments/gpu_calls.sh h100_rows      # issue 12: short12 without the learner (4 min)
-#     bash experiments/gpu_calls.sh h100_min       # issue 12: the fused camera and env step only
+#     bash experiments/gpu_calls.sh h100_min       # issue 12: the H100's camera rows, else the batch-32 learner
 #     bash experiments/gpu_calls.sh camera_sweep   # issue 12: camera and env step against envs
 #     bash experiments/gpu_calls.sh scenes_sweep   # issue 12: the three cameras on every scene
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
@@ -112,6 +112,21 @@ reproduce() {
   echo "reproduce exited with $? at $(date -u)"
   kill $packer 2>/dev/null
   tar --exclude=checkpoints -czf "$OUT/repro.tar.gz" -C /tmp/w repro
+}
+
+# the learner's rows at the paper's networks and 128 x 160 (bfloat16 encoder, 64 envs, 64 updates
+# per iteration) with the seeds' convolutions as given (TrainConfig.seed_conv), merged into
+# $OUT/bench_train_seeds.json as each process ends: $1 time box (s), $2 name, $3 batch sizes,
+# $4 seeds, $5 seed convs, $6.. more flags
+rows() {
+  local box=$1 name=$2 batch=$3 seeds=$4 conv=$5; shift 5
+  export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
+  mkdir -p /tmp/bt
+  echo "== bench_train $name: batch $batch, seeds $seeds, seed conv $conv"
+  timeout "$box" python experiments/bench_train.py --algos eirm --num-envs 64 \
+    --iterations 2 --chunks 2 --batch-size "$batch" --seeds "$seeds" --seed-conv "$conv" \
+    --encoder-dtype bfloat16 --json "/tmp/bt/$name.json" "$@"
+  python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/bt/*.json')) for r in json.load(open(f))], open('$OUT/bench_train_seeds.json','w'), indent=1)"
 }
 
 case "${1:-}" in
@@ -332,16 +347,6 @@ seeds_sweep)
   # with patches (--conv-impl), then batch 1,024 with 3 seeds if time is left; every row
   # merged into $OUT/bench_train_seeds.json as its process ends
   {
-    export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-    mkdir -p /tmp/bt
-    rows() {  # $1 time box (s), $2 name, $3 batch sizes, $4 seeds, $5 seed convs, $6.. flags
-      local box=$1 name=$2 batch=$3 seeds=$4 conv=$5; shift 5
-      echo "== bench_train $name: batch $batch, seeds $seeds, seed conv $conv"
-      timeout "$box" python experiments/bench_train.py --algos eirm --num-envs 64 \
-        --iterations 2 --chunks 2 --batch-size "$batch" --seeds "$seeds" --seed-conv "$conv" \
-        --encoder-dtype bfloat16 --json "/tmp/bt/$name.json" "$@"
-      python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/bt/*.json')) for r in json.load(open(f))], open('$OUT/bench_train_seeds.json','w'), indent=1)"
-    }
     rows 190 a_b32 32 1,3 unrolled,patches
     rows 120 b_b256 256 1,3 patches
     rows 70 c_b1024 1024 1 unrolled
@@ -364,12 +369,21 @@ h100_rows)
   short_rows > "$OUT/log.txt" 2>&1
   ;;
 h100_min)
-  # the least of it, about 2.5 minutes: the fused camera at 4,096 envs and the env step's paths
+  # the least of it, about 3 minutes. On an H100, the first time on this machine: the fused
+  # camera at 4,096 envs and the env step's paths (no H100 has those rows yet). On another card
+  # (an H200 has them, sessions 16-19), or a second time on the same warm machine: the learner
+  # at batch 32 with 1 seed and 3 seeds both ways (`seeds_sweep`'s first rows)
   {
-    export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
-    render_row camera_fused 60
-    unset XLA_FLAGS
-    env_rows 80
+    if nvidia-smi --query-gpu=name --format=csv,noheader | grep -q H100 \
+        && [ ! -e /tmp/.h100_min_done ]; then
+      touch /tmp/.h100_min_done
+      export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
+      render_row camera_fused 60
+      unset XLA_FLAGS
+      env_rows 80
+    else
+      rows 170 a_b32 32 1,3 unrolled,patches
+    fi
   } > "$OUT/log.txt" 2>&1
   ;;
 camera_sweep)
