@@ -32,7 +32,6 @@ class DeployedPolicy:
         if trainer.model is not None and model_params is None:
             raise ValueError(f"algo {trainer.config.algo!r} monitors with its world model: "
                              "model_params are needed")
-        self.ravel = ravel
         if ravel:
             self.flat_params, unravel_p = ravel_pytree(params)
             self.flat_model, unravel_m = ravel_pytree(model_params)

@@ -28,7 +28,6 @@ from flax import struct
 from jax.custom_batching import custom_vmap
 
 from eirm_jax import config
-from eirm_jax.config import CONV_IMPLS
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -75,9 +74,9 @@ class Encoder(nn.Module):
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         """image: uint8 (..., 3, H, W, 3), three frames oldest first -> z (..., latent)."""
-        if self.conv_impl not in CONV_IMPLS:
+        if self.conv_impl not in config.CONV_IMPLS:
             raise ValueError(f"Encoder.conv_impl={self.conv_impl!r} is invalid; allowed: "
-                             + ", ".join(CONV_IMPLS))
+                             + ", ".join(config.CONV_IMPLS))
         lead = image.shape[:-4]
         f, h, w, c = image.shape[-4:]
         x = image.reshape((-1, f, h, w, c)).astype(self.dtype) / 255.0

@@ -224,8 +224,8 @@ def main(argv=None):
             with open(args.json, "w") as f:
                 json.dump(row, f, indent=1)
         return
-    conv_impls = args.seed_conv.split(",")
-    bad = [c for c in conv_impls if c not in SEED_CONVS]
+    seed_convs = args.seed_conv.split(",")
+    bad = [c for c in seed_convs if c not in SEED_CONVS]
     if bad:
         p.error(f"--seed-conv={bad[0]!r} is invalid; allowed: " + ", ".join(SEED_CONVS))
     rows = []
@@ -241,7 +241,7 @@ def main(argv=None):
                 for utd in [float(u) for u in args.utd.split(",")]:
                     for batch in [int(b) for b in args.batch_size.split(",")]:
                         for seeds in [int(k) for k in args.seeds.split(",")]:
-                            for conv in (conv_impls if seeds > 1 else conv_impls[:1]):
+                            for conv in (seed_convs if seeds > 1 else seed_convs[:1]):
                                 row = bench(algo, n, args.iterations, args.chunks,
                                             args.height, args.width, args.scene, utd,
                                             args.devices, dtype, batch, seeds,

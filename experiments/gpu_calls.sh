@@ -49,7 +49,7 @@ render_row() {
   mkdir -p /tmp/fr
   echo "== bench_render 4096 $1"; timeout ${2:-60} python experiments/bench_render.py --scenes office \
     --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $1 --json "/tmp/fr/$1.json"
-  python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/fr/*.json')) for r in json.load(open(f))], open('$OUT/bench_render.json','w'), indent=1)"
+  merge_rows /tmp/fr "$OUT/bench_render.json"
 }
 
 # env steps/s at 4,096 envs, 128 x 160, with the fused camera (its pixel noise in the kernel),
@@ -64,11 +64,17 @@ env_rows() {
 
 # the learner's rows at the paper's networks and 128 x 160, bfloat16 (the GPU preset's encoder),
 # 64 envs and 64 updates per iteration: $1 its time box (s), $2 the script, $3 batch sizes,
-# $4 seeds (vmapped), $5 the JSON under $OUT, $6.. more flags
+# $4 seeds (vmapped), $5 the JSON (a name under $OUT, or a path), $6.. more flags
 train_rows() {
   local box=$1 script=$2 batch=$3 seeds=$4 json=$5; shift 5
+  [[ $json = /* ]] || json=$OUT/$json  # a name under $OUT, or a path
   timeout "$box" python "$script" --algos eirm --num-envs 64 --iterations 2 --chunks 2 \
-    --batch-size "$batch" --seeds "$seeds" --encoder-dtype bfloat16 --json "$OUT/$json" "$@"
+    --batch-size "$batch" --seeds "$seeds" --encoder-dtype bfloat16 --json "$json" "$@"
+}
+
+# the rows of every JSON file in folder $1, merged into the one file $2 (only 8 files come back)
+merge_rows() {
+  python -c "import json,glob; json.dump([r for f in sorted(glob.glob('$1/*.json')) for r in json.load(open(f))], open('$2','w'), indent=1)"
 }
 
 # the deployed step at batch 1, without and with XLA's command buffers (CUDA graphs) for every
@@ -123,10 +129,9 @@ rows() {
   export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
   mkdir -p /tmp/bt
   echo "== bench_train $name: batch $batch, seeds $seeds, seed conv $conv"
-  timeout "$box" python experiments/bench_train.py --algos eirm --num-envs 64 \
-    --iterations 2 --chunks 2 --batch-size "$batch" --seeds "$seeds" --seed-conv "$conv" \
-    --encoder-dtype bfloat16 --json "/tmp/bt/$name.json" "$@"
-  python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/bt/*.json')) for r in json.load(open(f))], open('$OUT/bench_train_seeds.json','w'), indent=1)"
+  train_rows "$box" experiments/bench_train.py "$batch" "$seeds" "/tmp/bt/$name.json" \
+    --seed-conv "$conv" "$@"
+  merge_rows /tmp/bt "$OUT/bench_train_seeds.json"
 }
 
 case "${1:-}" in
@@ -425,7 +430,7 @@ scenes_sweep)
       echo "== bench_render $scene"; timeout ${SCENE_S:-50} python experiments/bench_render.py \
         --scenes $scene --num-envs ${SCENE_ENVS:-1024,4096} --sizes ${SCENE_SIZES:-128x160} \
         --mjx-ray-max-envs 1024 --methods camera,camera_fused,mjx.ray --json "/tmp/sc/$scene.json"
-      python -c "import json,glob; json.dump([r for f in sorted(glob.glob('/tmp/sc/*.json')) for r in json.load(open(f))], open('$OUT/bench_render_scenes.json','w'), indent=1)"
+      merge_rows /tmp/sc "$OUT/bench_render_scenes.json"
     done
   } > "$OUT/log.txt" 2>&1
   ;;
