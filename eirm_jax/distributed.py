@@ -21,7 +21,9 @@ another task died"). Before that, a watchdog thread in every process gives this 
 message: each process writes a heartbeat counter into the service's key-value store every
 second, and a process that stops with an error posts the error there before it exits. A process
 that sees a peer's error, or a peer's counter standing still for --peer-timeout-s, prints which
-process and why and ends itself with EXIT_PEER_LOST.
+process and why and ends itself with EXIT_PEER_LOST. A collective whose peer was killed fails at
+once, before that timeout: the trainer then waits for the watchdog (`await_lost_peer`) before it
+reports the error as this process's own.
 """
 
 from __future__ import annotations
@@ -85,6 +87,16 @@ class Processes:
             self._watchdog.stop()
             _client().key_value_set(f"{_KEYS}done/{self.index}", "1", allow_overwrite=True)
             self._watchdog = None
+
+    def await_lost_peer(self) -> None:
+        """Gives the watchdog its --peer-timeout-s to find a lost peer, for an error of this
+        process that a lost peer may have caused: a collective whose peer was killed fails at
+        once (gloo: "Connection reset by peer"), before the peer's heartbeat has stood still
+        for that long. If a peer is lost, the watchdog ends this process here, with its message
+        and EXIT_PEER_LOST; otherwise this returns and the error is this process's own."""
+        watchdog = self._watchdog
+        if watchdog is not None and watchdog.is_alive():
+            watchdog.join(watchdog.timeout_s + 2.5)  # one beat's period and the store's calls
 
     def abandon(self, message: str, code: int) -> None:
         """Ends this process at once with `message` and exit code `code`, after posting the

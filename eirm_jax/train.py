@@ -360,6 +360,10 @@ def main(argv=None) -> int:
     except BaseException as e:
         if distributed.active() is None:
             raise
+        if not isinstance(e, KeyboardInterrupt):
+            # a collective fails at once when a peer dies: the watchdog names the peer and
+            # ends this process with EXIT_PEER_LOST, if that is what happened
+            distributed.active().await_lost_peer()
         import traceback
 
         traceback.print_exc()

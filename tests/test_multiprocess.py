@@ -85,11 +85,13 @@ class Launched:
         Rank 1 is connected ...", then "1 is connected to 1 peer ranks. ..."): every line with a
         piece of one is dropped, and so is a line that is only a number, the tail of a split
         "... Expected number of connected peer ranks is : 7" (seen once under load, session
-        11: process 1's stdout was "7\n"; the train CLI never prints a bare number)."""
+        11: process 1's stdout was "7\n"; the train CLI never prints a bare number), and so is
+        a blank line: two threads' lines written "a", "b", "\n", "\n" leave one (session 20:
+        process 1's stdout was "\n"; the train CLI prints no blank line)."""
         text = (self.tmp / f"{self.name}.{i}.out").read_text()
         return "".join(line for line in text.splitlines(True)
                        if "[Gloo]" not in line and "connected peer ranks" not in line
-                       and not line.strip().isdigit())
+                       and not line.strip().isdigit() and line.strip())
 
     def err(self, i):
         return (self.tmp / f"{self.name}.{i}.err").read_text()
