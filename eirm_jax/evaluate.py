@@ -234,12 +234,9 @@ def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> 
 
 
 def _names(flag: str, value: str, allowed) -> list[str]:
-    from eirm_jax.config import refuse
+    from eirm_jax.errors import names
 
-    names = [v for v in value.split(",") if v]
-    if not names or any(v not in allowed for v in names):
-        refuse(flag, value, f"comma-separated names from {', '.join(allowed)}")
-    return names
+    return names(f"--{flag}", value, allowed)
 
 
 def load_run_config(run):

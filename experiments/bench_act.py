@@ -40,6 +40,7 @@ import jax
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from eirm_jax.config import CONV_IMPLS, GPU_PRESET, TrainConfig, resolve  # noqa: E402
 from eirm_jax.deploy import DeployedPolicy  # noqa: E402
+from eirm_jax.errors import names_type  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
@@ -120,7 +121,7 @@ def main(argv=None):
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--encoder-dtype", default="float32,bfloat16")
-    p.add_argument("--conv-impl", default=None,
+    p.add_argument("--conv-impl", default=None, type=names_type("--conv-impl", CONV_IMPLS),
                    help="the encoder's convolutions (TrainConfig.conv_impl), comma-separated: "
                         "conv, patches; default the GPU preset's (conv), as a GPU-trained "
                         "agent deploys")
@@ -134,10 +135,7 @@ def main(argv=None):
         from experiments.profiling import dump_hlo
 
         dump_hlo(os.path.join(args.profile, "hlo"))
-    impls = args.conv_impl.split(",") if args.conv_impl else [None]
-    bad = [c for c in impls if c not in (None, *CONV_IMPLS)]
-    if bad:
-        p.error(f"--conv-impl={bad[0]!r} is invalid; allowed: " + ", ".join(CONV_IMPLS))
+    impls = args.conv_impl or [None]
     rows = []
     for algo in args.algos.split(","):
         for dtype in args.encoder_dtype.split(","):

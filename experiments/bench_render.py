@@ -46,6 +46,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import envs  # noqa: E402
 from envs.camera import rotate_yaw  # noqa: E402
 from envs.nav_env import mount_position  # noqa: E402
+from eirm_jax.errors import names  # noqa: E402
 from experiments.profiling import timed  # noqa: E402
 
 
@@ -224,12 +225,10 @@ def _methods(text, only):
         return (only,)
     if text is None:
         return None
-    names = tuple(m for m in text.split(",") if m)
-    bad = [m for m in names if m not in METHODS]
-    if bad or not names:
-        raise SystemExit(f"--methods={text!r} is invalid; allowed: a comma-separated list of "
-                         f"{', '.join(METHODS)}")
-    return names
+    try:
+        return tuple(names("--methods", text, METHODS))
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
 
 
 def main(argv=None):

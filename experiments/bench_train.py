@@ -22,6 +22,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from eirm_jax.config import CONV_IMPLS, SEED_CONVS, TrainConfig, resolve  # noqa: E402
+from eirm_jax.errors import names_type  # noqa: E402
 from eirm_jax.trainer import Trainer  # noqa: E402
 
 
@@ -196,7 +197,7 @@ def main(argv=None):
     p.add_argument("--seeds", default="1", help="comma-separated seed counts (vmapped)")
     p.add_argument("--flat-optimizer", action="store_true",
                    help="each Adam over one flat parameter vector (TrainConfig.flat_optimizer)")
-    p.add_argument("--seed-conv", default="unrolled",
+    p.add_argument("--seed-conv", default="unrolled", type=names_type("--seed-conv", SEED_CONVS),
                    help="how several vmapped seeds run their encoders' convolutions "
                         "(TrainConfig.seed_conv), comma-separated: unrolled, patches; rows of "
                         "one seed run plain convolutions and are timed once")
@@ -224,10 +225,7 @@ def main(argv=None):
             with open(args.json, "w") as f:
                 json.dump(row, f, indent=1)
         return
-    seed_convs = args.seed_conv.split(",")
-    bad = [c for c in seed_convs if c not in SEED_CONVS]
-    if bad:
-        p.error(f"--seed-conv={bad[0]!r} is invalid; allowed: " + ", ".join(SEED_CONVS))
+    seed_convs = args.seed_conv
     rows = []
 
     def save(row):  # the finished rows and this one, rewritten whole

@@ -100,3 +100,32 @@ def test_bench_render_methods_flag_keeps_the_order_and_refuses_unknown_names():
         with pytest.raises(SystemExit, match="--methods=.*invalid; allowed: .*camera_fused_brute"):
             _methods(bad, None)
     assert set(_methods(",".join(METHODS), None)) == set(METHODS)
+
+
+def test_the_benchmarks_comma_list_flags_parse_and_refuse_in_one_line(capsys):
+    """bench_train --seed-conv and bench_act --conv-impl read comma lists through
+    eirm_jax.errors.names_type: a good list comes back in order; a bad or empty one exits
+    (argparse, status 2) with one line naming the value and the allowed names."""
+    import argparse
+
+    import pytest
+
+    from eirm_jax.errors import names
+
+    assert names("--seed-conv", "patches,unrolled", ("unrolled", "patches")) == [
+        "patches", "unrolled"]
+    for bad in ("grouped", ",", "patches,fft"):
+        with pytest.raises(ValueError, match=f"--seed-conv='{bad}' is invalid; allowed: "
+                                             "comma-separated names from unrolled, patches"):
+            names("--seed-conv", bad, ("unrolled", "patches"))
+    from experiments import bench_act, bench_train
+
+    for module, flag in ((bench_train, "--seed-conv"), (bench_act, "--conv-impl")):
+        with pytest.raises(SystemExit) as exit_:
+            module.main([flag, "fft"])
+        assert exit_.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.endswith(f"error: argument {flag}: {flag}='fft' is invalid; allowed: "
+                            "comma-separated names from " + ", ".join(
+                                ("unrolled", "patches") if flag == "--seed-conv"
+                                else ("conv", "patches"))), err
