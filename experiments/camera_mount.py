@@ -28,21 +28,20 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from experiments import corridors  # noqa: E402
 from experiments.scene_files import train_or_evaluate  # noqa: E402
 
-HALF_LENGTH = 0.306  # the chassis' half length (xml/ugv.xml)
-
-
 def patch(camera_x: float) -> None:
     """Every NavEnv made after this call mounts its camera at body-frame x = `camera_x` (m),
-    the height and the lateral offset unchanged."""
+    the height and the lateral offset unchanged; an x off the chassis (its half length read
+    from the env's model, xml/ugv.xml) exits with the allowed range."""
     from envs import nav_env
 
-    if not -HALF_LENGTH <= camera_x <= HALF_LENGTH:
-        raise SystemExit(f"--camera-x {camera_x}: {-HALF_LENGTH} to {HALF_LENGTH} m is allowed "
-                         "(on the chassis)")
     original = getattr(nav_env.NavEnv.__init__, "original", nav_env.NavEnv.__init__)
 
     def init(self, *args, **kwargs):
         original(self, *args, **kwargs)
+        half_length = self.chassis_half[0]
+        if not -half_length <= camera_x <= half_length:
+            raise SystemExit(f"--camera-x {camera_x}: {-half_length:g} to {half_length:g} m is "
+                             "allowed (on the chassis)")
         offset = np.array(self.camera_offset, dtype=np.float64, copy=True)
         offset[0] = camera_x
         self.camera_offset = offset

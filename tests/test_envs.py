@@ -516,7 +516,8 @@ def test_camera_mount_experiment_moves_the_camera_and_refuses_a_mount_off_the_ch
         monkeypatch):
     """experiments/camera_mount.py (issue 11's experiment): envs made after the patch render
     from body-frame x = --camera-x at the same height, a frame that differs from the front
-    mount's at the same pose; a mount off the chassis is refused by name."""
+    mount's at the same pose; a mount off the chassis (its half length read from the robot's
+    model) is refused by name."""
     from envs import nav_env
     from experiments import camera_mount
 
@@ -531,5 +532,6 @@ def test_camera_mount_experiment_moves_the_camera_and_refuses_a_mount_off_the_ch
     a = np.asarray(jax.jit(front.reset)(key).obs["image"], np.float32)
     b = np.asarray(jax.jit(centre.reset)(key).obs["image"], np.float32)
     assert np.abs(a - b).mean() > 1.0
-    with pytest.raises(SystemExit, match="--camera-x 0.5"):
-        camera_mount.patch(0.5)
+    camera_mount.patch(0.5)  # refused where the env reads its chassis: when one is made
+    with pytest.raises(SystemExit, match=r"--camera-x 0.5: -0.306 to 0.306 m is allowed"):
+        envs.make("office", image_height=12, image_width=16)
