@@ -113,7 +113,8 @@ class RealBuffer:
             true_state=up(self.true_state, true_state),
             episode_step=up(self.episode_step, episode_step), action=up(self.action, action),
             reward=up(self.reward, reward), cost=up(self.cost, cost), risk=up(self.risk, risk),
-            regime=up(self.regime, regime), collision=up(self.collision, collision), terminal=up(self.terminal, terminal),
+            regime=up(self.regime, regime), collision=up(self.collision, collision),
+            terminal=up(self.terminal, terminal),
             valid=up(self.valid, valid), time=self.time.at[c].set(time),
             cursor=(c + 1) % self.rows, count=self.count + 1)
 

@@ -116,7 +116,8 @@ def check_finite(metrics: dict, first_step: int, num_envs: int) -> None:
         if bad.any():
             it = int(np.argwhere(bad)[0][-1])
             raise TrainingDiverged(
-                f"{key} became {v[np.nonzero(bad)][0]} at env step {first_step + (it + 1) * num_envs}"
+                f"{key} became {v[np.nonzero(bad)][0]} at env step "
+                f"{first_step + (it + 1) * num_envs}"
                 "; stopping (the last good checkpoint is kept)")
 
 
@@ -182,7 +183,8 @@ def run(config, log=print) -> dict:
     processes = distributed.connect(config)  # before anything asks JAX for a device
     import jax
 
-    from eirm_jax.checkpoint import CheckpointError, Checkpointer, load_config_json, write_text_atomic
+    from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
+                                     write_text_atomic)
     from eirm_jax.config import resolve
     from eirm_jax.evaluate import evaluate_seeds, make_evaluator
     from eirm_jax.trainer import programs
@@ -316,7 +318,8 @@ def run(config, log=print) -> dict:
         if chunk_index % config.checkpoint_every == 0 or chunk_index == total_chunks:
             checkpointer.save(chunk_index, state, {"chunk": chunk_index, "step": step},
                               skip=() if config.checkpoint_buffers else BUFFERS)
-        if config.eval_every and step - last_eval >= config.eval_every and chunk_index < total_chunks:
+        if (config.eval_every and step - last_eval >= config.eval_every
+                and chunk_index < total_chunks):
             evaluate(step)
             last_eval = step
     final_eval = evaluate(total_chunks * steps_per_chunk)

@@ -198,7 +198,8 @@ class Trainer:
                                            c.latent_size if self.predict_latent else 0)
         return TrainState(
             params=params, critic_opt=self.critic_tx.init(critic_params),
-            actor_opt=self.actor_tx.init(params.actor), alpha_opt=self.alpha_tx.init(params.log_alpha),
+            actor_opt=self.actor_tx.init(params.actor),
+            alpha_opt=self.alpha_tx.init(params.log_alpha),
             model=model, beta=jnp.float32(c.beta_init if c.constrained else 0.0), env=env_state,
             real=real, virtual=virtual, episode_return=jnp.zeros(self.num_envs), rng=rng,
             iteration=jnp.int32(0))
@@ -508,7 +509,8 @@ class Trainer:
         ema = lambda new, old: optax.incremental_update(new, old, c.tau)  # noqa: E731
         params = AgentParams(
             encoder=encoder, actor=actor, critic=critic,
-            target_encoder=ema(encoder, p.target_encoder), target_critic=ema(critic, p.target_critic),
+            target_encoder=ema(encoder, p.target_encoder),
+            target_critic=ema(critic, p.target_critic),
             log_alpha=log_alpha)
         metrics = {"loss/critic": q_loss, "loss/cost_critic": c_loss, "loss/actor": a_loss,
                    "loss/alpha": al_loss, "alpha": alpha, "q_mean": losses.masked_mean(
@@ -583,7 +585,8 @@ class Trainer:
                                                                     valid))
 
         if self.model is not None:
-            target = new_env.obs["state"] if c.model_target == "noisy" else new_env.info["true_state"]
+            target = (new_env.obs["state"] if c.model_target == "noisy"
+                      else new_env.info["true_state"])
             mp = self.model.update_normalizers(ts.model.params, obs["state"], z, action,
                                                target - obs["state"], valid)
             ts = ts.replace(model=ts.model.replace(params=mp))

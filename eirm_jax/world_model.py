@@ -355,7 +355,9 @@ class EnsembleWorldModel:
         pred = self.predict(params, state, latent, action, context)  # (N, B, ...)
         b = state.shape[0]
         member = jax.random.randint(k_member, (b,), 0, self.config.ensemble_size)
-        pick = lambda x: jnp.take_along_axis(x, member[None, :, *([None] * (x.ndim - 2))], 0)[0]
+        def pick(x):
+            return jnp.take_along_axis(x, member[None, :, *([None] * (x.ndim - 2))], 0)[0]
+
         mean, var, p = pick(pred.mean), pick(pred.variance), pick(pred.cost_probability)
         p_term = pick(pred.termination_probability)
         delta = mean + jnp.sqrt(var) * jax.random.normal(k_eps, mean.shape)

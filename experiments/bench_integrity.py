@@ -47,7 +47,9 @@ def bench(repeats=200, large_batch=4096, large_repeats=50) -> dict:
         s = jnp.asarray(np.random.default_rng(0).normal(size=shape + (S,)), jnp.float32)
         z = jnp.zeros(shape + (L,))
         a = jnp.zeros(shape + (A,))
-        call = lambda: im.monitor(model, ts.params, s, z, a, bias_var=bias, alert_limit=0.5)
+        def call():
+            return im.monitor(model, ts.params, s, z, a, bias_var=bias, alert_limit=0.5)
+
         jax.block_until_ready(call())
         t = median_time(call, repeats if batch == 1 else large_repeats)
         rows[f"monitor_batch{batch}"] = {"seconds": t, "per_second": batch / t}

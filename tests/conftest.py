@@ -11,7 +11,8 @@ os.environ.setdefault("XLA_FLAGS",
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", os.environ.get("EIRM_JAX_CACHE", "/tmp/eirm-jax-cache"))
+jax.config.update("jax_compilation_cache_dir",
+                  os.environ.get("EIRM_JAX_CACHE", "/tmp/eirm-jax-cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 SMALL = dict(image_height=12, image_width=16, num_range_rays=32)

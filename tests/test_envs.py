@@ -93,7 +93,8 @@ def test_conformance(scene, small_overrides):
         action = jnp.asarray(rng.uniform(-1, 1, (BATCH, 2)), jnp.float32)
         prev = state
         state = c.step(state, action)
-        _finite((state.obs["state"], state.reward, state.cost, state.metrics, state.info["true_state"]))
+        _finite((state.obs["state"], state.reward, state.cost, state.metrics,
+                 state.info["true_state"]))
         for key in ("reward", "cost", "done"):
             assert getattr(state, key).shape == (BATCH,)
         assert set(np.unique(np.asarray(state.cost))) <= {0.0, 1.0}
@@ -274,7 +275,8 @@ def test_bad_names_and_overrides():
         envs.make("office", noise="loud")
     with pytest.raises(ValueError, match="fov_deg=400"):
         envs.make("office", fov_deg=400)
-    with pytest.raises(ValueError, match="camera_method=.sometimes.*auto, reference, culled, fused"):
+    with pytest.raises(ValueError,
+                       match="camera_method=.sometimes.*auto, reference, culled, fused"):
         envs.make("office", camera_method="sometimes")
     with pytest.raises(ValueError, match="movers_yield='yes' is invalid; allowed: True or False"):
         envs.make("canteen", movers_yield="yes", render=False)

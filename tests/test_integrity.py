@@ -158,7 +158,8 @@ def trained():
 def model_batch(data, idx):
     from eirm_jax.world_model import WorldModelBatch
     s, z, a, d, c = (x[idx] for x in data)
-    return WorldModelBatch(state=s, latent=z, action=a, delta=d, cost=c, termination=c, mask=jnp.ones(idx.shape))
+    return WorldModelBatch(state=s, latent=z, action=a, delta=d, cost=c, termination=c,
+                           mask=jnp.ones(idx.shape))
 
 
 def test_ensemble_learns_noise_and_epistemic(trained):

@@ -42,7 +42,8 @@ def test_installed_scenes_load():
 def _loaded_after(imports: str, prefixes: tuple[str, ...]) -> list[str]:
     """Modules under `prefixes` that a fresh interpreter holds after running `imports`."""
     code = (f"import sys; {imports}; "
-            f"print(sorted({{m.split('.')[0] for m in sys.modules if m.startswith({prefixes!r})}}))")
+            "print(sorted({m.split('.')[0] for m in sys.modules "
+            f"if m.startswith({prefixes!r})}}))")
     out = subprocess.run([sys.executable, "-c", code], cwd=str(REPO), capture_output=True,
                          text=True)
     assert out.returncode == 0, out.stderr

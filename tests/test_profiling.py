@@ -106,8 +106,6 @@ def test_the_benchmarks_comma_list_flags_parse_and_refuse_in_one_line(capsys):
     """bench_train --seed-conv and bench_act --conv-impl read comma lists through
     eirm_jax.errors.names_type: a good list comes back in order; a bad or empty one exits
     (argparse, status 2) with one line naming the value and the allowed names."""
-    import argparse
-
     import pytest
 
     from eirm_jax.errors import names

@@ -22,11 +22,14 @@ def test_matches_mj_ray(scene):
     rng = np.random.default_rng(0)
     n = 400
     x0, x1, y0, y1 = geo.bounds
-    origins = np.stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n), rng.uniform(0.05, 1.8, n)], 1)
+    origins = np.stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n),
+                        rng.uniform(0.05, 1.8, n)], 1)
     dirs = rng.normal(size=(n, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    one_ray = lambda o, d: jax.tree.map(lambda x: x[0], caster.cast(
-        data.geom_xpos, data.geom_xmat, o, d[None]))
+    def one_ray(o, d):
+        return jax.tree.map(lambda x: x[0], caster.cast(data.geom_xpos, data.geom_xmat, o,
+                                                         d[None]))
+
     hit = jax.jit(jax.vmap(one_ray))(origins.astype(np.float32), dirs.astype(np.float32))
     ref_d, ref_id, ref_n = [], [], []
     for o, d in zip(origins, dirs):

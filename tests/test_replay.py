@@ -52,7 +52,8 @@ def test_stacks_match_the_env():
         np.testing.assert_array_equal(got, stack % 256)
         ok = ~done
         next_stack = history[t + 1][0]
-        np.testing.assert_array_equal(np.asarray(tr.next_image)[ok, :, 0, 0, 0], next_stack[ok] % 256)
+        np.testing.assert_array_equal(np.asarray(tr.next_image)[ok, :, 0, 0, 0],
+                                      next_stack[ok] % 256)
         np.testing.assert_array_equal(np.asarray(tr.mask), ok.astype(np.float32))
         np.testing.assert_allclose(np.asarray(tr.next_state)[:, 0], t + 1)
 

@@ -50,7 +50,8 @@ SCRIPT = textwrap.dedent("""
                    zip(jax.tree.leaves(states[src][0]), jax.tree.leaves(restored)))
         devices = len(restored.env.reward.sharding.device_set)
         _, m = chunk(restored)  # and it trains on
-        moved[f"{src}->{dst}"] = [same, devices, bool(np.isfinite(np.asarray(m["loss/critic"])).all())]
+        finite = bool(np.isfinite(np.asarray(m["loss/critic"])).all())
+        moved[f"{src}->{dst}"] = [same, devices, finite]
     print(json.dumps({"worst": worst, "moved": moved}))
 """)
 
