@@ -118,12 +118,11 @@ def test_the_benchmarks_comma_list_flags_parse_and_refuse_in_one_line(capsys):
             names("--seed-conv", bad, ("unrolled", "patches"))
     from experiments import bench_act, bench_train
 
-    for module, flag in ((bench_train, "--seed-conv"), (bench_act, "--conv-impl")):
+    for module, flag, allowed in ((bench_train, "--seed-conv", "unrolled, patches"),
+                                  (bench_act, "--conv-impl", "conv, patches")):
         with pytest.raises(SystemExit) as exit_:
             module.main([flag, "fft"])
         assert exit_.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert err.endswith(f"error: argument {flag}: {flag}='fft' is invalid; allowed: "
-                            "comma-separated names from " + ", ".join(
-                                ("unrolled", "patches") if flag == "--seed-conv"
-                                else ("conv", "patches"))), err
+                            f"comma-separated names from {allowed}"), err
