@@ -195,6 +195,12 @@ class TrainConfig:
     (mbpo, or --real-ratio below 1)."""
     latent_size: Optional[int] = None
     """Visual latent z size (the encoder's output); default 256 on a GPU, 64 on CPU."""
+    range_inputs: int = 0
+    """Rangefinder sectors the agent reads beside the camera: 0 (default; the paper's agent sees
+    the camera and the goal features only) or a divisor of the ring's 64 rays. Each sector's
+    least distance, over 3 m and capped at 1, joins the visual latent z, so the actor, the
+    critics and the world model all read it (NOTES.md: the chassis' corners clip wall ends that
+    the front camera no longer sees)."""
     hidden_sizes: Optional[tuple[int, ...]] = None
     """Actor and critic FC layers; default [512, 256] on a GPU (Table II), [256, 128] on CPU."""
     channels: Optional[tuple[int, ...]] = None
@@ -415,6 +421,12 @@ def validate(c: TrainConfig) -> None:
         refuse("beta_init", c.beta_init, ">= 0")
     if c.ensemble_size < 2:
         refuse("ensemble_size", c.ensemble_size, ">= 2")
+    rays = envs.EnvConfig().num_range_rays
+    if (not isinstance(c.range_inputs, int) or isinstance(c.range_inputs, bool)
+            or c.range_inputs < 0 or (c.range_inputs and rays % c.range_inputs)):
+        refuse("range_inputs", c.range_inputs,
+               f"0 or a divisor of the rangefinder's {rays} rays ("
+               + ", ".join(str(d) for d in range(1, rays + 1) if rays % d == 0) + ")")
     if c.conv_impl not in (None, *CONV_IMPLS):
         refuse("conv_impl", c.conv_impl, ", ".join(CONV_IMPLS))
     if c.seed_conv not in (None, *SEED_CONVS):

@@ -61,7 +61,8 @@ class PatchConv(nn.Module):
         return patches @ weights + bias
 
 
-SEED_CONVS = ("none", *config.SEED_CONVS)  # Networks.seed_conv; none: one seed's program
+SEED_CONVS = ("none", *config.SEED_CONVS)
+RANGE_SCALE = 3.0  # m: a rangefinder sector's feature is min(distance / RANGE_SCALE, 1)  # Networks.seed_conv; none: one seed's program
 
 
 class Encoder(nn.Module):
@@ -256,8 +257,40 @@ class Networks(struct.PyTreeNode):
     state_indices: tuple[int, ...] = struct.field(pytree_node=False)
     # how a vmap over seeds (several parameter sets) runs the encoder: SEED_CONVS
     seed_conv: str = struct.field(pytree_node=False, default="none")
+    # rangefinder sectors joined to z (TrainConfig.range_inputs; 0: the camera's latent alone),
+    # each the least distance of its rays over `range_scale`, capped at 1: what avoidance needs
+    # is the near range, which a scale of the rangefinder's 10 m would squeeze into 0 .. 0.1
+    range_sectors: int = struct.field(pytree_node=False, default=0)
+    range_scale: float = struct.field(pytree_node=False, default=RANGE_SCALE)
 
-    def encode(self, encoder_params, image) -> jax.Array:
+    @property
+    def latent_size(self) -> int:
+        """Size of z: the encoder's latent, and the range sectors when the agent reads them."""
+        return self.encoder.latent_size + self.range_sectors
+
+    def range_features(self, ranges) -> jax.Array:
+        """(..., R) rangefinder distances (m) -> (..., sectors) in [0, 1]: each sector's least
+        distance (R / sectors neighbouring rays) over the rangefinder's range."""
+        r = ranges.shape[-1]
+        if r % self.range_sectors:
+            raise ValueError(f"range_inputs={self.range_sectors} is invalid for a rangefinder "
+                             f"of {r} rays; allowed: a divisor of {r}")
+        sectors = ranges.reshape(ranges.shape[:-1] + (self.range_sectors, r // self.range_sectors))
+        return jnp.clip(jnp.min(sectors, -1) / self.range_scale, 0.0, 1.0).astype(jnp.float32)
+
+    def encode(self, encoder_params, image, ranges=None) -> jax.Array:
+        """z of an observation: the encoder's latent of the images (..., 3, H, W, 3) uint8,
+        joined, when the agent reads the rangefinder (`range_sectors` > 0), with its sector
+        features of `ranges` (..., R) -> (..., latent_size)."""
+        z = self._encode_images(encoder_params, image)
+        if not self.range_sectors:
+            return z
+        if ranges is None:
+            raise ValueError(f"the agent reads {self.range_sectors} rangefinder sectors "
+                             "(range_inputs) but no ranges were given")
+        return jnp.concatenate([z, self.range_features(ranges)], -1)
+
+    def _encode_images(self, encoder_params, image) -> jax.Array:
         """z of the images, (..., 3, H, W, 3) uint8 -> (..., latent). `seed_conv` says how a
         vmap over seeds runs the convolutions: "none", JAX's rule (grouped convolutions; one
         seed's program); "unrolled", one plain encoder per seed (`unrolled_under_vmap`);
@@ -278,10 +311,10 @@ class Networks(struct.PyTreeNode):
         """Head input: the visual latent joined with the selected goal features."""
         return jnp.concatenate([z, state[..., self.state_indices]], -1)
 
-    def init(self, rng, image, state, init_alpha: float) -> AgentParams:
+    def init(self, rng, image, state, init_alpha: float, ranges=None) -> AgentParams:
         k_enc, k_act, k_cri = jax.random.split(rng, 3)
         enc = self.encoder.init(k_enc, image)
-        z = self.encode(enc, image)
+        z = self.encode(enc, image, ranges)
         feats = self.features(z, state)
         action = jnp.zeros(feats.shape[:-1] + (self.actor.action_size,))
         actor = self.actor.init(k_act, feats)
@@ -311,10 +344,12 @@ def _unrolled_encoders(encoder: Encoder):
 
 def make_networks(channels, latent_size, hidden_sizes, action_size=2,
                   state_indices=(0, 1), encoder_dtype="float32", kernel_size=5,
-                  seed_conv="none", conv_impl="conv") -> Networks:
+                  seed_conv="none", conv_impl="conv", range_sectors=0,
+                  range_scale=RANGE_SCALE) -> Networks:
     return Networks(encoder=Encoder(tuple(channels), latent_size, jnp.dtype(encoder_dtype),
                                     kernel_size, conv_impl),
-                    seed_conv=seed_conv,
+                    seed_conv=seed_conv, range_sectors=int(range_sectors),
+                    range_scale=float(range_scale),
                     actor=Actor(tuple(hidden_sizes), action_size),
                     critic=CriticEnsemble(tuple(hidden_sizes)),
                     state_indices=tuple(state_indices))

@@ -63,6 +63,9 @@ class Transitions:
     virtual: jax.Array  # (B,) 1 for synthetic transitions
     next_latent: Optional[jax.Array] = None  # (B, L) the model's next visual latent (the
     # synthetic samples of a latent-predicting model; zeros for real ones), else None
+    ranges: Optional[jax.Array] = None  # (B, R) the rangefinder ring at o_k, where the agent
+    # reads it (TrainConfig.range_inputs), else None
+    next_ranges: Optional[jax.Array] = None  # (B, R) the ring at the bootstrap observation
 
 
 @struct.dataclass
@@ -82,10 +85,13 @@ class RealBuffer:
     time: jax.Array  # int32 (T,) iteration that wrote the row
     cursor: jax.Array  # int32 (), next row to write
     count: jax.Array  # int32 (), rows written so far
+    ranges: Optional[jax.Array] = None  # (T, E, R) the rangefinder ring, where the agent reads
+    # it (TrainConfig.range_inputs), else None
 
     @classmethod
     def create(cls, rows: int, envs: int, height: int, width: int, state_size: int,
-               action_size: int) -> "RealBuffer":
+               action_size: int, range_size: int = 0) -> "RealBuffer":
+        """`range_size` > 0: the rows also hold the rangefinder ring of that many rays."""
         if rows < 4:
             raise ValueError(f"a replay buffer of {rows} rows per env is too small; allowed: "
                              "at least 4 (the trainer asks for 8 + n_step)")
@@ -97,15 +103,19 @@ class RealBuffer:
                    regime=jnp.zeros((rows, envs), jnp.int32), collision=z(), terminal=z(),
                    valid=z(),
                    time=jnp.full((rows,), -(2 ** 30), jnp.int32), cursor=jnp.int32(0),
-                   count=jnp.int32(0))
+                   count=jnp.int32(0), ranges=z(range_size) if range_size else None)
 
     @property
     def rows(self) -> int:
         return self.frames.shape[0]
 
     def add(self, time, frame, state, true_state, episode_step, action, reward, cost, risk,
-            regime, collision, terminal, valid) -> "RealBuffer":
-        """Writes one row (every leaf has a leading env axis)."""
+            regime, collision, terminal, valid, ranges=None) -> "RealBuffer":
+        """Writes one row (every leaf has a leading env axis); `ranges` where the buffer holds
+        them."""
+        if (ranges is None) != (self.ranges is None):
+            raise ValueError("RealBuffer.add: ranges must be given exactly when the buffer holds "
+                             "them (created with range_size > 0)")
         c = self.cursor
         up = lambda buf, x: buf.at[c].set(x.astype(buf.dtype))  # noqa: E731
         return self.replace(
@@ -116,7 +126,8 @@ class RealBuffer:
             regime=up(self.regime, regime), collision=up(self.collision, collision),
             terminal=up(self.terminal, terminal),
             valid=up(self.valid, valid), time=self.time.at[c].set(time),
-            cursor=(c + 1) % self.rows, count=self.count + 1)
+            cursor=(c + 1) % self.rows, count=self.count + 1,
+            ranges=None if ranges is None else up(self.ranges, ranges))
 
     def max_age(self) -> jax.Array:
         """Oldest sampleable row age: rows k-2 .. k+1 must all still be in the ring."""
@@ -157,18 +168,22 @@ class RealBuffer:
             collision=collision, steps=steps,
             next_image=self._stack(nxt, env, ep + n), next_state=self.state[nxt, env],
             next_true_state=self.true_state[nxt, env], terminal=terminal,
-            mask=mask * self.valid[row, env], virtual=jnp.zeros_like(mask))
+            mask=mask * self.valid[row, env], virtual=jnp.zeros_like(mask),
+            ranges=None if self.ranges is None else self.ranges[row, env],
+            next_ranges=None if self.ranges is None else self.ranges[nxt, env])
 
     def group_axes(self) -> "RealBuffer":
         """vmap axes of a `grouped` view: the group axis of per-env leaves, none elsewhere."""
-        return self.replace(**{f.name: (1 if f.name in PER_ENV_FIELDS else None)
+        return self.replace(**{f.name: (1 if f.name in PER_ENV_FIELDS
+                                        and getattr(self, f.name) is not None else None)
                                for f in dataclasses.fields(self)})
 
     def grouped(self, groups: int) -> "RealBuffer":
         """A view whose (T, E, ...) leaves are (T, G, E / G, ...)."""
         t, e = self.frames.shape[:2]
         split = lambda x: x.reshape((t, groups, e // groups) + x.shape[2:])  # noqa: E731
-        return self.replace(**{f: split(getattr(self, f)) for f in PER_ENV_FIELDS})
+        return self.replace(**{f: split(getattr(self, f)) for f in PER_ENV_FIELDS
+                               if getattr(self, f) is not None})
 
     def sample_index(self, rng, groups: int, per_group: int, min_age: int = 1):
         """(row, env-within-group, mask), each (G, per_group), uniform over the rows that have
@@ -207,7 +222,7 @@ class RealBuffer:
 
 # RealBuffer leaves with an env axis (axis 1); `time`, `cursor` and `count` have none.
 PER_ENV_FIELDS = ("frames", "state", "true_state", "episode_step", "action", "reward", "cost",
-                  "risk", "regime", "collision", "terminal", "valid")
+                  "risk", "regime", "collision", "terminal", "valid", "ranges")
 
 
 @struct.dataclass
@@ -273,15 +288,19 @@ class VirtualBuffer:
             fresh = (now - vb.time[i] <= rb.rows - 4) & (rb.time[row] == vb.time[i])
             mask = jnp.where(filled > 0, 1.0, 0.0) * fresh.astype(jnp.float32)
             ep = rb.episode_step[row, env]
+            nxt = (row + 1) % rb.rows
             return Transitions(
                 image=rb._stack(row, env, ep), state=vb.state[i], true_state=vb.true_state[i],
                 action=vb.action[i], reward=vb.reward[i], cost=vb.cost[i], risk=vb.risk[i],
                 regime=rb.regime[row, env],
                 collision=vb.collision[i], steps=jnp.ones(i.shape),
-                next_image=rb._stack((row + 1) % rb.rows, env, ep + 1),
+                next_image=rb._stack(nxt, env, ep + 1),
                 next_state=vb.next_state[i], next_true_state=vb.next_true_state[i],
                 terminal=vb.terminal[i], mask=mask, virtual=jnp.ones(i.shape),
-                next_latent=None if vb.next_latent is None else vb.next_latent[i])
+                next_latent=None if vb.next_latent is None else vb.next_latent[i],
+                # the rangefinder, as the images, of the real rows the transition branched from
+                ranges=None if rb.ranges is None else rb.ranges[row, env],
+                next_ranges=None if rb.ranges is None else rb.ranges[nxt, env])
 
         vaxes = self.replace(**{f.name: (None if f.name in ("cursor", "count") else 0)
                                 for f in dataclasses.fields(self)})

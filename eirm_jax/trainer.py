@@ -127,7 +127,9 @@ class Trainer:
                                   state_indices=envs.nav_env.GOAL_FEATURES,
                                   encoder_dtype=c.encoder_dtype, kernel_size=c.kernel_size,
                                   seed_conv=c.seed_conv if len(c.seed_list) > 1 else "none",
-                                  conv_impl=c.conv_impl)
+                                  conv_impl=c.conv_impl, range_sectors=c.range_inputs)
+        # the rangefinder ring the replay keeps where the agent reads it (--range-inputs)
+        self.range_size = self.base_env.config.num_range_rays if c.range_inputs else 0
         self.target_entropy = -float(ACTION_SIZE)
         adam = ((lambda lr: optax.flatten(optax.adam(lr))) if c.flat_optimizer
                 else optax.adam)  # --flat-optimizer: one flat vector per optimiser
@@ -146,7 +148,7 @@ class Trainer:
         self.predict_latent = bool(c.model_latent)
         if c.model_based:
             self.model = EnsembleWorldModel(
-                self.state_size, c.latent_size, ACTION_SIZE,
+                self.state_size, self.nets.latent_size, ACTION_SIZE,
                 WorldModelConfig(ensemble_size=c.ensemble_size, hidden_sizes=c.model_hidden,
                                  learning_rate=c.model_lr, batch_size=c.model_batch_size,
                                  position_indices=envs.nav_env.POSITION_INDICES,
@@ -186,16 +188,18 @@ class Trainer:
         k_env, k_net, k_model, rng = jax.random.split(rng, 4)
         env_state = self.reset_envs(jax.random.split(k_env, self.num_envs))
         obs = env_state.obs
-        params = self.nets.init(k_net, obs["image"][:1], obs["state"][:1], c.init_alpha)
+        params = self.nets.init(k_net, obs["image"][:1], obs["state"][:1], c.init_alpha,
+                                obs["ranges"][:1])
         critic_params = (params.encoder, params.critic)
         real = RealBuffer.create(self.rows, self.num_envs, c.image_height, c.image_width,
-                                 self.state_size, ACTION_SIZE)
+                                 self.state_size, ACTION_SIZE, self.range_size)
         model = virtual = None
         if self.model is not None:
             model = self.model.init_train_state(k_model)
             virtual = VirtualBuffer.create(c.virtual_buffer_size, self.groups, self.state_size,
                                            ACTION_SIZE,
-                                           c.latent_size if self.predict_latent else 0)
+                                           self.nets.latent_size if self.predict_latent
+                                           else 0)
         return TrainState(
             params=params, critic_opt=self.critic_tx.init(critic_params),
             actor_opt=self.actor_tx.init(params.actor),
@@ -270,7 +274,7 @@ class Trainer:
         best-valued candidate within the constraint, else the least risky one.
         """
         c = self.config
-        z = self.nets.encode(params.encoder, obs["image"])
+        z = self.nets.encode(params.encoder, obs["image"], obs.get("ranges"))
         feats = self.nets.features(z, obs["state"])
         dist = self.nets.policy(params.actor, feats)
         k_sample, k_cand, k_uniform = jax.random.split(rng, 3)
@@ -323,9 +327,10 @@ class Trainer:
         m = self.model.config
         n, b = m.ensemble_size, m.batch_size
         t = ts.real.sample(rng, n * b, self.groups)  # bootstrap: with replacement, per member
-        z = jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.image))
+        z = jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.image, t.ranges))
         target = t.next_state if m.target == "noisy" else t.next_true_state
-        next_z = (jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.next_image))
+        next_z = (jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.next_image,
+                                                         t.next_ranges))
                   if self.predict_latent else None)
         batch = WorldModelBatch(state=t.state, latent=z, action=t.action,
                                 delta=target - t.state, cost=t.cost, termination=t.collision,
@@ -364,7 +369,7 @@ class Trainer:
         g = self.groups
         row, env, mask = ts.real.sample_index(k_idx, g, c.rollout_batch // g)  # (G, R / G)
         t = ts.real.gather_grouped(g, row, env, mask)  # flat (R, ...)
-        z = jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.image))
+        z = jax.lax.stop_gradient(self.nets.encode(ts.params.encoder, t.image, t.ranges))
         offset = t.state - t.true_state  # the source step's noise
         source_ended = t.terminal  # (1) above
         mparams = ts.model.params
@@ -457,7 +462,7 @@ class Trainer:
 
         # targets, with the EMA encoder, bootstrapped `steps` real steps ahead; a synthetic
         # sample of a latent-predicting model from the latent the model predicts for its action
-        z_next = nets.encode(p.target_encoder, next_image)
+        z_next = nets.encode(p.target_encoder, next_image, batch.next_ranges)
         if batch.next_latent is not None:
             z_next = jnp.where(batch.virtual[:, None] > 0, batch.next_latent, z_next)
         f_next = nets.features(z_next, batch.next_state)
@@ -476,7 +481,7 @@ class Trainer:
             # the encoder and the three critics (one ensemble) under one loss; an unconstrained
             # algorithm leaves the cost member untrained (its gradient is zero)
             enc, critic = trainable
-            z = nets.encode(enc, image)
+            z = nets.encode(enc, image, batch.ranges)
             f = nets.features(z, batch.state)
             q3 = nets.critic.apply(critic, f, batch.action)
             q = q3[REWARD_MEMBERS]
@@ -557,7 +562,7 @@ class Trainer:
             true_state=ts.env.info["true_state"], episode_step=ts.env.info["step"],
             action=action, reward=new_env.reward, cost=new_env.cost, risk=step_risk,
             regime=noise_model.regime, collision=new_env.metrics["collision"], terminal=terminal,
-            valid=valid)
+            valid=valid, ranges=obs["ranges"] if self.range_size else None)
         ret = ts.episode_return + new_env.reward * valid
         finished = new_env.done * valid
         metrics = {
