@@ -61,8 +61,8 @@ class PatchConv(nn.Module):
         return patches @ weights + bias
 
 
-SEED_CONVS = ("none", *config.SEED_CONVS)
-RANGE_SCALE = 3.0  # m: a rangefinder sector's feature is min(distance / RANGE_SCALE, 1)  # Networks.seed_conv; none: one seed's program
+SEED_CONVS = ("none", *config.SEED_CONVS)  # Networks.seed_conv; none: one seed's program
+RANGE_SCALE = 3.0  # m: a rangefinder sector's feature is min(distance / RANGE_SCALE, 1)
 
 
 class Encoder(nn.Module):

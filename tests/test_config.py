@@ -132,3 +132,42 @@ def test_bad_convolution_choices_are_refused_in_one_line():
         validate(TrainConfig(seeds="0,1", seed_conv="grouped"))
     with pytest.raises(ValueError, match="--conv-impl='fft'.*allowed: conv, patches"):
         validate(TrainConfig(conv_impl="fft"))
+
+
+def test_range_inputs_join_z_as_sector_minima_and_bad_values_are_refused():
+    """--range-inputs K: z gains K features, each the least distance of its K-th of the ring
+    over 3 m, capped at 1 (a NumPy reference); K must divide the ring's rays; an agent that
+    reads the ring refuses an observation without one; an old config.json reads as 0."""
+    import pytest
+
+    from eirm_jax.config import validate
+    from eirm_jax.networks import RANGE_SCALE, make_networks
+
+    nets = make_networks((4,), 6, (8,), kernel_size=3, range_sectors=4)
+    assert nets.latent_size == 10 and RANGE_SCALE == 3.0
+    rng = np.random.default_rng(0)
+    ranges = rng.uniform(0.1, 10.0, (2, 5, 16)).astype(np.float32)
+    want = np.minimum(ranges.reshape(2, 5, 4, 4).min(-1) / 3.0, 1.0)
+    np.testing.assert_allclose(np.asarray(nets.range_features(jnp.asarray(ranges))), want,
+                               rtol=1e-6)
+    image = jnp.zeros((5, 3, 8, 8, 3), jnp.uint8)
+    params = nets.init(jax.random.PRNGKey(0), image, jnp.zeros((5, 8)), 0.1, ranges[0])
+    z = nets.encode(params.encoder, image, jnp.asarray(ranges[0]))
+    assert z.shape == (5, 10)
+    np.testing.assert_allclose(np.asarray(z[:, 6:]), want[0], rtol=1e-6)  # after the camera's
+    np.testing.assert_array_equal(np.asarray(z[:, :6]),
+                                  np.asarray(nets.replace(range_sectors=0).encode(params.encoder,
+                                                                                image)))
+    with pytest.raises(ValueError, match="reads 4 rangefinder sectors.*no ranges were given"):
+        nets.encode(params.encoder, image)
+    with pytest.raises(ValueError, match="range_inputs=4 is invalid for a rangefinder of 6 "
+                                         "rays; allowed: a divisor of 6"):
+        nets.range_features(jnp.ones((6,)))
+
+    validate(TrainConfig(range_inputs=16))
+    assert TrainConfig.from_dict({"scene": "office"}).range_inputs == 0
+    for bad in (5, -1, 128, True):
+        with pytest.raises(ValueError) as e:
+            validate(TrainConfig(range_inputs=bad))
+        assert (f"--range-inputs={bad!r} is invalid; allowed: 0 or a divisor of the "
+                "rangefinder's 64 rays (1, 2, 4, 8, 16, 32, 64)") in str(e.value)

@@ -168,3 +168,58 @@ def test_n_step_samples_match_a_python_reference():
             assert float(tr.next_state[0, 0]) == t + used  # the bootstrap observation's row
             checked += 1
     assert checked > 10
+
+
+def test_the_rangefinder_ring_is_stored_and_sampled_with_its_row():
+    """A buffer that holds the ring (`range_size` > 0, for --range-inputs) returns, for every
+    sampled transition, the ring of its own row and of the row it bootstraps from, in grouped
+    n-step samples and in virtual samples (which take the ring of their source row, as they take
+    its images); one that does not hold it refuses a ring, and one that does refuses none."""
+    rows, envs, rays, steps, n = 12, 4, 5, 20, 3
+    buf = RealBuffer.create(rows, envs, H, W, S, A, range_size=rays)
+    rng = np.random.default_rng(7)
+    for t in range(steps):
+        ident = 100.0 * t + np.arange(envs)  # the row's identity, in the state and the ring
+        buf = buf.add(time=t, frame=jnp.zeros((envs, H, W, 3), jnp.uint8),
+                      state=jnp.asarray(np.repeat(ident[:, None], S, 1), jnp.float32),
+                      true_state=jnp.zeros((envs, S)), episode_step=jnp.full(envs, t),
+                      action=jnp.zeros((envs, A)), reward=jnp.zeros(envs), cost=jnp.zeros(envs),
+                      risk=jnp.zeros(envs), regime=jnp.zeros(envs, jnp.int32),
+                      collision=jnp.zeros(envs),
+                      terminal=jnp.asarray(rng.random(envs) < 0.2, jnp.float32),
+                      valid=jnp.ones(envs),
+                      ranges=jnp.asarray(ident[:, None] + np.arange(rays) / 10.0, jnp.float32))
+    tr = buf.sample(jax.random.PRNGKey(1), 64, groups=2, n_step=n)
+    ranges, nxt = np.asarray(tr.ranges), np.asarray(tr.next_ranges)
+    assert ranges.shape == nxt.shape == (64, rays)
+    np.testing.assert_allclose(ranges, np.asarray(tr.state)[:, :1] + np.arange(rays) / 10.0)
+    np.testing.assert_allclose(nxt, np.asarray(tr.next_state)[:, :1] + np.arange(rays) / 10.0)
+    assert np.any(np.asarray(tr.steps) > 1)  # some bootstrap rows lie several rows ahead
+
+    now = steps - 1
+    vb = VirtualBuffer.create(4, 1, S, A)
+    vb = vb.add(row=jnp.array([[now % rows - 3]]), env=jnp.array([[2]]),
+                time=jnp.array([[now - 3]]), state=jnp.zeros((1, 1, S)),
+                true_state=jnp.zeros((1, 1, S)), action=jnp.zeros((1, 1, A)),
+                reward=jnp.zeros((1, 1)), cost=jnp.zeros((1, 1)), risk=jnp.zeros((1, 1)),
+                collision=jnp.zeros((1, 1)), next_state=jnp.zeros((1, 1, S)),
+                next_true_state=jnp.zeros((1, 1, S)), terminal=jnp.zeros((1, 1)))
+    vt = vb.sample(jax.random.PRNGKey(2), 8, buf, now)
+    source = 100.0 * (now - 3) + 2
+    assert np.all(np.asarray(vt.mask) == 1)  # the source row is still in the ring
+    ring = np.broadcast_to(np.arange(rays) / 10.0, (8, rays))
+    np.testing.assert_allclose(np.asarray(vt.ranges), source + ring)
+    np.testing.assert_allclose(np.asarray(vt.next_ranges), source + 100.0 + ring)
+
+    plain = RealBuffer.create(rows, envs, H, W, S, A)
+    assert plain.ranges is None and plain.gather(jnp.array([0]), jnp.array([0]),
+                                                 jnp.ones(1)).ranges is None
+    row = dict(time=0, frame=jnp.zeros((envs, H, W, 3), jnp.uint8), state=jnp.zeros((envs, S)),
+               true_state=jnp.zeros((envs, S)), episode_step=jnp.zeros(envs, jnp.int32),
+               action=jnp.zeros((envs, A)), reward=jnp.zeros(envs), cost=jnp.zeros(envs),
+               risk=jnp.zeros(envs), regime=jnp.zeros(envs, jnp.int32),
+               collision=jnp.zeros(envs), terminal=jnp.zeros(envs), valid=jnp.ones(envs))
+    with pytest.raises(ValueError, match="ranges must be given exactly when"):
+        plain.add(**row, ranges=jnp.zeros((envs, rays)))
+    with pytest.raises(ValueError, match="ranges must be given exactly when"):
+        buf.add(**row)

@@ -400,3 +400,25 @@ def test_collisions_experiment_reports_each_episode_end_pose_and_monitor(open_sc
     assert summary.startswith("open level0:") and "of 6" in summary
     with pytest.raises(SystemExit, match="--scene 'nowhere'"):
         collisions.main(["--run", learned["eirm"]["out"], "--scene", "nowhere"])
+
+
+def test_an_agent_that_reads_the_rangefinder_traces_every_step(open_scene):
+    """--range-inputs 8, traced only (no compilation): the replay keeps the ring, the world
+    model reads z with the 8 sectors, and a chunk (acting, rollouts, model and agent updates)
+    keeps the state's shapes (tests/test_config.py checks the sector features z holds)."""
+    from eirm_jax.config import TrainConfig, resolve
+    from eirm_jax.trainer import Trainer
+
+    cfg, _ = resolve(TrainConfig(algo="eirm", total_steps=STEPS,
+                                 **dict(CONFIG, range_inputs=8)), "cpu")
+    trainer = Trainer(cfg)
+    shapes = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    rows = CONFIG["buffer_size"] // CONFIG["num_envs"]
+    assert shapes.real.ranges.shape == (rows, CONFIG["num_envs"], 64)
+    assert trainer.nets.latent_size == CONFIG["latent_size"] + 8
+    assert trainer.model.input_size == (envs.STATE_SIZE + CONFIG["latent_size"] + 8 + 2
+                                        + trainer.model.context_size)
+    after = jax.eval_shape(lambda ts: trainer.chunk(ts)[0], shapes)
+    leaves = lambda t: [(x.shape, x.dtype) for x in jax.tree.leaves(t)]  # noqa: E731
+    assert jax.tree.structure(after) == jax.tree.structure(shapes)
+    assert leaves(after) == leaves(shapes)
