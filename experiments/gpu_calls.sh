@@ -176,6 +176,8 @@ multiscene)
   # agent hit a maze wall within 30-45 steps, and the film shows how; its office GIF is in docs/).
   # TRAIN_SCENES (default office,canteen) picks the training scenes, e.g.
   # office_partitioned,canteen: the office with a wall across its central aisle (session 15)
+  # TRAIN_FLAGS adds training flags, e.g. "--range-inputs 16" (the agent reads the rangefinder
+  # ring beside the camera, session 22)
   # The maze stage gets 90 s after the training's deadline (session 16: the final test of two
   # scenes ran 88 s past T, and the maze test then ran out of 55 s while compiling); the whole
   # call is about T + 250 s, so TRAIN_S=300 inside a `timeout 560`
@@ -183,7 +185,7 @@ multiscene)
   train_eirm "--deadline-s $((T + 110)) --maze-deadline-s $((T + 200)) --video-deadline-s $((T + 250))
               --maze-episodes 20 --maze-scenes maze,maze_forward
               --video-scene ${VIDEO_SCENE:-maze_forward}" \
-    "--scene ${TRAIN_SCENES:-office,canteen} --eval-episodes 50 --time-limit-s $T"
+    "--scene ${TRAIN_SCENES:-office,canteen} --eval-episodes 50 --time-limit-s $T ${TRAIN_FLAGS:-}"
   ;;
 corridors)
   # issue 11's maze question at the paper's scale: eirm trained on the corridor hall of
