@@ -36,6 +36,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--noise", default="level0", choices=noise_lib.PRESET_NAMES)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--run-seed", type=int, default=None,
+                    help="which seed of a run of several (vmapped) seeds to test")
     ap.add_argument("--shield-fallbacks", default=None, choices=tuple(SHIELD_FALLBACKS),
                     help="override the run's TrainConfig.shield_fallbacks")
     args = ap.parse_args(argv)
@@ -47,9 +49,16 @@ def main(argv=None) -> list[dict]:
         config = load_run_config(args.run)
         if args.shield_fallbacks is not None:
             config = dataclasses.replace(config, shield_fallbacks=args.shield_fallbacks)
-        if len(config.seed_list) != 1:
-            raise SystemExit(f"--run {args.run}: a run of one seed is needed ({config.seeds!r})")
+        seeds = config.seed_list
+        if len(seeds) > 1 and args.run_seed not in seeds:
+            raise SystemExit(f"--run-seed={args.run_seed!r} is invalid for --run {args.run}; "
+                             f"allowed: one of its seeds, {', '.join(map(str, seeds))}")
+        if len(seeds) == 1 and args.run_seed not in (None, seeds[0]):
+            raise SystemExit(f"--run-seed={args.run_seed!r} is invalid for --run {args.run}; "
+                             f"allowed: its one seed, {seeds[0]}")
         trainer, state, _, _ = restore_run(args.run, config)
+        if len(seeds) > 1:  # the seeds' states are stacked on a leading axis
+            state = jax.tree.map(lambda x: x[seeds.index(args.run_seed)], state)
     except CheckpointError as e:
         raise SystemExit(str(e)) from None
     env = envs.make(args.scene, image_height=config.image_height, image_width=config.image_width,
