@@ -270,7 +270,7 @@ class Networks(struct.PyTreeNode):
 
     def range_features(self, ranges) -> jax.Array:
         """(..., R) rangefinder distances (m) -> (..., sectors) in [0, 1]: each sector's least
-        distance (R / sectors neighbouring rays) over the rangefinder's range."""
+        distance (R / sectors neighbouring rays) over `range_scale`, capped at 1."""
         r = ranges.shape[-1]
         if r % self.range_sectors:
             raise ValueError(f"range_inputs={self.range_sectors} is invalid for a rangefinder "
