@@ -251,15 +251,16 @@ def test_canteen_pedestrians_never_walk_into_a_robot_that_stands_still():
     for yields in (True, False):
         env = envs.make("canteen", render=False, image_height=4, image_width=4,
                         movers_yield=yields)
-        state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
-            jax.random.split(jax.random.PRNGKey(3), 24), jnp.int32(0))
 
-        def run(state):
+        def run(keys):  # reset and the 120 steps: one compilation a walker rule
+            state = jax.vmap(env.reset, in_axes=(0, None))(keys, jnp.int32(0))
+
             def body(s, _):
                 s = jax.vmap(env.step, in_axes=(0, None))(s, jnp.array([-1.0, 0.0]))
                 return s, s.metrics["collision"]
             return jax.lax.scan(body, state, None, length=120)[1]
-        hits[yields] = np.asarray(jax.jit(run)(state)).max(0)
+        hits[yields] = np.asarray(jax.jit(run)(jax.random.split(jax.random.PRNGKey(3), 24))
+                                  ).max(0)
     assert hits[True].sum() == 0, hits
     assert hits[False].mean() >= 0.4, hits
 
@@ -433,9 +434,14 @@ def test_office_walls_moves_its_partitions_every_episode_and_keeps_the_goal_reac
     inner = env.env
     geo, n = inner.geometry, 160
     assert len(geo.mover_geoms) == 4 and not inner.spec.dynamic and inner.spec.alert_limit == 0.5
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), n))
+
+    @jax.jit
+    def reset_and_step(keys):  # one compilation
+        state = jax.vmap(env.reset)(keys)
+        return state, jax.vmap(env.step)(state, jnp.zeros((n, 2)))
+
+    state, stepped = reset_and_step(jax.random.split(jax.random.PRNGKey(1), n))
     walls = np.asarray(state.data.mocap_pos)[:, inner._mover_mocap, :2]  # (n, 4, 2)
-    stepped = jax.jit(jax.vmap(env.step))(state, np.zeros((n, 2), np.float32))
     moved = np.asarray(stepped.data.mocap_pos)[:, inner._mover_mocap, :2]
     same_episode = np.asarray(stepped.info["step"]) == 1
     np.testing.assert_array_equal(moved[same_episode], walls[same_episode])  # speed 0

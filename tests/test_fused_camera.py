@@ -136,8 +136,13 @@ def test_env_observations_with_the_fused_camera():
     for method in ("fused", "reference"):
         env = envs.AutoReset(envs.make("canteen", image_height=16, image_width=20,
                                        camera_method=method))
-        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 4))
-        state = jax.jit(jax.vmap(env.step))(state, np.full((4, 2), 0.5, np.float32))
+
+        @jax.jit
+        def reset_and_step(keys, action):  # one compilation a method
+            return jax.vmap(env.step)(jax.vmap(env.reset)(keys), action)
+
+        state = reset_and_step(jax.random.split(jax.random.PRNGKey(0), 4),
+                               np.full((4, 2), 0.5, np.float32))
         images[method] = np.asarray(state.obs["image"]).astype(np.int16)
     assert images["fused"].shape == (4, 3, 16, 20, 3)
     diff = np.abs(images["fused"] - images["reference"])

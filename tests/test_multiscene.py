@@ -64,6 +64,7 @@ def test_one_agent_trains_on_office_and_canteen_and_is_tested_in_each(tmp_path):
     assert summary["chunk_compilations"] == 1
     for r in summary["metrics"]:
         assert np.isfinite(r["loss_critic"]), r
+        assert r["pl_mean"] is None and r["eirm_mean"] is None, r  # sac: no model, no PL
 
     from eirm_jax.config import resolve
     from eirm_jax.evaluate import make_evaluator

@@ -81,7 +81,9 @@ import envs
 from eirm_jax.trainer import _in_mesh
 assert len(jax.devices()) == 2, jax.devices()
 mesh = Mesh(np.array(jax.devices()), ("data",))
-env = envs.make("canteen", image_height=8, image_width=10, camera_method="fused")
+# the maze: the fewest geoms, so the cheapest interpreted kernel on CPU (the scene does
+# not matter here; tests/test_fused_camera.py checks every scene)
+env = envs.make("maze", image_height=8, image_width=10, camera_method="fused")
 data = jax.jit(env.reset)(jax.random.PRNGKey(0)).data
 rng = np.random.default_rng(0)
 pts = env.start_points[rng.integers(len(env.start_points), size=4)]

@@ -2,8 +2,11 @@
 its outputs, resume repeats an uninterrupted run, NaN and bad input stop cleanly.
 
 The scene is an easy open layout (a 4 x 4 m room) registered from tests/assets through the public
-registry, the way a user adds a scene. Two learning runs (SAC, EIRM) are the costly part; the CLI
-tests use the EIRM run's exact config, so their compilations come from the persistent cache.
+registry, the way a user adds a scene. One learning run (EIRM: SAC-Lagrangian with the world
+model, the monitor and the shield) is the costly part; the CLI tests use its exact config, so
+their programs come from the process's program cache or the persistent compilation cache. (SAC
+alone trains in tests/test_multiscene.py and tests/test_reproduce.py, unscored: a second
+learning run here cost about 15 % of the suite.)
 """
 
 import json
@@ -60,12 +63,9 @@ def learned(open_scene, tmp_path_factory):
     from eirm_jax.config import TrainConfig
     from eirm_jax.train import run
 
-    out = {}
-    for algo in ("sac", "eirm"):
-        cfg = TrainConfig(algo=algo, total_steps=STEPS, eval_episodes=32,
-                          out=str(tmp_path_factory.mktemp(algo)), **CONFIG)
-        out[algo] = run(cfg, log=lambda m: None)
-    return out
+    cfg = TrainConfig(algo="eirm", total_steps=STEPS, eval_episodes=32,
+                      out=str(tmp_path_factory.mktemp("eirm")), **CONFIG)
+    return {"eirm": run(cfg, log=lambda m: None)}
 
 
 def test_learning_beats_random_policy(learned):
@@ -73,21 +73,20 @@ def test_learning_beats_random_policy(learned):
     from eirm_jax.evaluate import make_evaluator, summarize
     from eirm_jax.trainer import Trainer
 
+    # sac's config: an agent without a shield, so that the random policy's actions all run
     cfg, _ = resolve(TrainConfig(algo="sac", total_steps=STEPS, **CONFIG), "cpu")
     trainer = Trainer(cfg)
     evaluate, _ = make_evaluator(trainer, 64, random_policy=True)
     regime = noise_lib.regime_index("normal")
     random_sr = summarize(evaluate(None, None, jax.random.PRNGKey(1), regime)[0])["success_rate"]
-    for algo in ("sac", "eirm"):
-        final = learned[algo]["final_eval"][0]
-        assert final["success_rate"] >= random_sr + 0.3, (algo, final, random_sr)
-        assert final["success_rate"] >= 0.5, (algo, final)
+    final = learned["eirm"]["final_eval"][0]
+    assert final["success_rate"] >= random_sr + 0.3, (final, random_sr)
+    assert final["success_rate"] >= 0.5, final
 
 
 def test_no_recompilation_after_first_chunk(learned):
-    for algo in ("sac", "eirm"):
-        assert learned[algo]["chunks"] == STEPS // CHUNK_STEPS
-        assert learned[algo]["chunk_compilations"] == 1
+    assert learned["eirm"]["chunks"] == STEPS // CHUNK_STEPS
+    assert learned["eirm"]["chunk_compilations"] == 1
 
 
 def test_metrics_and_dual_variable(learned):
@@ -101,7 +100,7 @@ def test_metrics_and_dual_variable(learned):
     assert betas[-1] < betas[0]  # the constraint holds in the open room: beta relaxes
     pl = [r["pl_mean"] for r in rows]
     assert all(p > 0 for p in pl) and pl[-1] < pl[0]  # the model grows confident (Fig. 6)
-    assert all(r["pl_mean"] is None for r in learned["sac"]["metrics"])  # no model, no PL
+    # (sac logs no PL: tests/test_multiscene.py)
 
 
 def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
@@ -327,7 +326,8 @@ def test_evaluate_writes_a_video_of_test_episodes(open_scene, learned, tmp_path)
     from eirm_jax.evaluate import main
 
     video = tmp_path / "episodes.gif"
-    assert main(["--run", learned["eirm"]["out"], "--noise", "level2", "--episodes", "4",
+    # 32 episodes: the learned run's test program, reused (the video's program is its own)
+    assert main(["--run", learned["eirm"]["out"], "--noise", "level2", "--episodes", "32",
                  "--out", str(tmp_path / "t.jsonl"), "--video", str(video),
                  "--video-episodes", "2", "--video-stride", "40"]) == 0
     with Image.open(video) as gif:
