@@ -1,10 +1,12 @@
 """Several processes, one run (issue 13), on CPU processes of this machine.
 
-2 processes with 4 simulated devices each train like one process with 8 (same flags, seed and
-steps); a killed process ends the run within --peer-timeout-s with a message from the survivor;
-the run then resumes from its last checkpoint (the newest one damaged first, so that --resume
-falls back to the one before) and repeats the killed run's chunk exactly. A process started
-with other flags, and a run whose processes do not all come, end every process with a message.
+2 processes with 4 simulated devices each train like one process with one device (same flags,
+seed and steps: sharded over processes and devices, the run computes what an unsharded one
+does; tests/test_sharding.py checks 8 devices of one process, for eirm); a killed process ends
+the run within --peer-timeout-s with a message from the survivor; the run then resumes from its
+last checkpoint (the newest one damaged first, so that --resume falls back to the one before)
+and repeats the killed run's chunk exactly. A process started with other flags, and a run whose
+processes do not all come, end every process with a message.
 
 CPU collectives between processes use gloo, jax 0.10's default: nothing to set. Every wait has a
 timeout, and every process started here is killed (by its pid) when a test ends. Compilation is
@@ -142,9 +144,9 @@ def _same(a, b, rel):
 
 def test_two_processes_train_like_one_survive_a_killed_process_and_resume(tmp_path, launched):
     run, reference = tmp_path / "run", tmp_path / "reference"
-    one = launched("reference")  # one process, 8 devices
+    one = launched("reference")  # one process, one device
     one.start(FLAGS + ["--total-steps", str(REFERENCE_CHUNKS * CHUNK_STEPS),
-                       "--out", str(reference)], devices=8)
+                       "--out", str(reference)], devices=1)
     first = launched("first")  # 2 processes, 4 devices each, until process 1 is killed
     first.processes(FLAGS + ["--total-steps", str(100 * CHUNK_STEPS), "--out", str(run),
                              "--peer-timeout-s", "5"], count=2, devices=4)
@@ -187,7 +189,7 @@ def test_two_processes_train_like_one_survive_a_killed_process_and_resume(tmp_pa
     assert one.wait(0, timeout=300) == 0, one.logs()
     ref = _rows(reference)
     assert len(ref) == REFERENCE_CHUNKS
-    for i, row in enumerate(rows):  # 2 x 4 devices = 1 x 8 (up to the order of reductions)
+    for i, row in enumerate(rows):  # 2 x 4 devices = 1 x 1 (up to the order of reductions)
         assert _same(row, ref[i], rel=1e-4) == [], (i, _same(row, ref[i], rel=1e-4))
     assert any(r["loss_critic"] is not None for r in rows)  # learning happened in the rows
 
