@@ -6,7 +6,7 @@ registry, the way a user adds a scene. One learning run (EIRM: SAC-Lagrangian wi
 model, the monitor and the shield) is the costly part; the CLI tests use its exact config, so
 their programs come from the process's program cache or the persistent compilation cache. (SAC
 alone trains in tests/test_multiscene.py and tests/test_reproduce.py, unscored: a second
-learning run here cost about 15 % of the suite.)
+learning run here cost about 150 s of a 2,400-s cold suite on a slowed 2-core CPU, session 23.)
 """
 
 import json
@@ -65,7 +65,7 @@ def learned(open_scene, tmp_path_factory):
 
     cfg = TrainConfig(algo="eirm", total_steps=STEPS, eval_episodes=32,
                       out=str(tmp_path_factory.mktemp("eirm")), **CONFIG)
-    return {"eirm": run(cfg, log=lambda m: None)}
+    return run(cfg, log=lambda m: None)  # the run's summary
 
 
 def test_learning_beats_random_policy(learned):
@@ -79,21 +79,21 @@ def test_learning_beats_random_policy(learned):
     evaluate, _ = make_evaluator(trainer, 64, random_policy=True)
     regime = noise_lib.regime_index("normal")
     random_sr = summarize(evaluate(None, None, jax.random.PRNGKey(1), regime)[0])["success_rate"]
-    final = learned["eirm"]["final_eval"][0]
+    final = learned["final_eval"][0]
     assert final["success_rate"] >= random_sr + 0.3, (final, random_sr)
     assert final["success_rate"] >= 0.5, final
 
 
 def test_no_recompilation_after_first_chunk(learned):
-    assert learned["eirm"]["chunks"] == STEPS // CHUNK_STEPS
-    assert learned["eirm"]["chunk_compilations"] == 1
+    assert learned["chunks"] == STEPS // CHUNK_STEPS
+    assert learned["chunk_compilations"] == 1
 
 
 def test_metrics_and_dual_variable(learned):
     need = {"step", "episode_reward", "success_rate", "collision_rate", "pl_mean", "alert_limit",
             "beta", "eirm_mean", "loss_critic", "loss_actor", "loss_alpha", "loss_cost_critic",
             "model_loss", "env_steps_per_s"}
-    rows = learned["eirm"]["metrics"]
+    rows = learned["metrics"]
     assert need <= set(rows[0])
     betas = np.array([r["beta"] for r in rows])
     assert np.all(betas >= 0)
@@ -120,7 +120,7 @@ def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
     assert (out / "checkpoints" / "2").is_dir()
     assert main(_cli_args(total_steps=3 * CHUNK_STEPS, resume=True, **common)) == 0
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    reference = learned["eirm"]["metrics"][:3]
+    reference = learned["metrics"][:3]
     assert len(rows) == 3
     for got, ref in zip(rows, reference):
         for key in ref:
@@ -214,7 +214,7 @@ def test_damaged_checkpoint_falls_back_to_the_newest_intact_one(open_scene, lear
     assert "resuming from checkpoint step 1, the newest intact one" in said
     assert (out / "checkpoints" / "2.damaged").is_dir()
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    reference = learned["eirm"]["metrics"][:3]
+    reference = learned["metrics"][:3]
     assert [r["step"] for r in rows] == [r["step"] for r in reference]
     for got, ref in zip(rows, reference):
         for key in ref:
@@ -243,7 +243,7 @@ def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, lear
                                                               act(self, *a, **k))[1])
     # a process that did not train the run: its programs are made afresh
     monkeypatch.setattr(trainer_lib, "_PROGRAMS", collections.OrderedDict())
-    run_dir = learned["eirm"]["out"]
+    run_dir = learned["out"]
     out = tmp_path / "test.jsonl"
     assert main(["--run", run_dir, "--noise", "normal,level2", "--episodes", "32",
                  "--out", str(out)]) == 0
@@ -253,7 +253,7 @@ def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, lear
     assert len(traces) == 1  # and a second test of the run in this process reuses it
     rows = [json.loads(x) for x in out.read_text().splitlines()]
     assert [(r["scene"], r["noise"]) for r in rows] == [("open", "normal"), ("open", "level2")]
-    final = learned["eirm"]["final_eval"][0]  # trained under "normal": the same episodes
+    final = learned["final_eval"][0]  # trained under "normal": the same episodes
     for key in ("success_rate", "collision_rate", "episode_reward", "mean_steps"):
         assert rows[0][key] == pytest.approx(final[key], rel=1e-5), key
     assert rows[0]["step"] == final["step"]
@@ -327,7 +327,7 @@ def test_evaluate_writes_a_video_of_test_episodes(open_scene, learned, tmp_path)
 
     video = tmp_path / "episodes.gif"
     # 32 episodes: the learned run's test program, reused (the video's program is its own)
-    assert main(["--run", learned["eirm"]["out"], "--noise", "level2", "--episodes", "32",
+    assert main(["--run", learned["out"], "--noise", "level2", "--episodes", "32",
                  "--out", str(tmp_path / "t.jsonl"), "--video", str(video),
                  "--video-episodes", "2", "--video-stride", "40"]) == 0
     with Image.open(video) as gif:
@@ -343,7 +343,7 @@ def test_evaluate_writes_a_video_of_test_episodes(open_scene, learned, tmp_path)
 def test_tensorboard_events_carry_every_logged_scalar(learned):
     from eirm_jax.tblog import read_scalars
 
-    run = pathlib.Path(learned["eirm"]["out"])
+    run = pathlib.Path(learned["out"])
     scalars = read_scalars(run / "tensorboard" / "seed_0")
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     for key in ("success_rate", "loss_critic", "pl_mean", "beta", "env_steps_per_s"):
@@ -351,7 +351,7 @@ def test_tensorboard_events_carry_every_logged_scalar(learned):
         assert [s for s, _ in scalars[key]] == [s for s, _ in logged], key
         np.testing.assert_allclose([v for _, v in scalars[key]], [v for _, v in logged],
                                    rtol=1e-6, err_msg=key)
-    final = learned["eirm"]["final_eval"]
+    final = learned["final_eval"]
     for r in final:
         (step, value), = scalars[f"eval/{r['noise']}/success_rate"][-1:]
         assert step == r["step"] and value == pytest.approx(r["success_rate"])
@@ -380,7 +380,7 @@ def test_collisions_experiment_reports_each_episode_end_pose_and_monitor(open_sc
     monitor's cost and EIRM of the last actions are probabilities; a bad scene is refused."""
     from experiments import collisions
 
-    rows = collisions.main(["--run", learned["eirm"]["out"], "--scene", "open",
+    rows = collisions.main(["--run", learned["out"], "--scene", "open",
                             "--episodes", "6"])
     env = envs.make("open", image_height=8, image_width=10)
     x0, x1, y0, y1 = env.geometry.bounds
@@ -399,7 +399,7 @@ def test_collisions_experiment_reports_each_episode_end_pose_and_monitor(open_sc
     summary = capsys.readouterr().out.strip().splitlines()[-1]
     assert summary.startswith("open level0:") and "of 6" in summary
     with pytest.raises(SystemExit, match="--scene 'nowhere'"):
-        collisions.main(["--run", learned["eirm"]["out"], "--scene", "nowhere"])
+        collisions.main(["--run", learned["out"], "--scene", "nowhere"])
 
 
 def test_an_agent_that_reads_the_rangefinder_traces_every_step(open_scene):
