@@ -35,7 +35,8 @@ def _poses(env, n, seed):
 def test_fused_camera_matches_mj_ray_and_the_reference(scene):
     """Per pixel: the same hit geom as mj_ray on >= 99.5 % of pixels (or both miss), the
     distance within 1e-3 m where it is the same; the colours within 0.5 of the reference
-    camera's (RayCaster + FisheyeCamera._shade) on >= 99.5 % of pixels."""
+    camera's (RayCaster + FisheyeCamera._shade) on >= 99.5 % of pixels; on the maze, the
+    colours `render` writes are `cast`'s."""
     env = envs.make(scene, image_height=48, image_width=64, camera_method="fused")
     assert env.camera.method == "fused" and env.camera.fused is not None
     assert env.camera.culled is None
@@ -48,13 +49,16 @@ def test_fused_camera_matches_mj_ray_and_the_reference(scene):
     xpos, xmat = data.geom_xpos.astype(np.float32), data.geom_xmat.astype(np.float32)
     rgb, t, geom = map(np.asarray, jax.jit(jax.vmap(
         lambda o, y: cam.fused.cast(xpos, xmat, o, y)))(origins, yaw))
-    frames = np.asarray(jax.jit(jax.vmap(lambda o, y: cam.render(xpos, xmat, o, y)))(
-        origins, yaw))
+    frames = rgb.reshape(4, cam.height, cam.width, 3)
+    if scene == "maze":  # render (the kernel writing colours alone) is cast's colours; the
+        # kernel's code is the same on every scene, so one scene (the cheapest) checks it
+        rendered = np.asarray(jax.jit(jax.vmap(lambda o, y: cam.render(xpos, xmat, o, y)))(
+            origins, yaw))
+        np.testing.assert_array_equal(rendered, frames)
     reference = FisheyeCamera(model, cam.caster.geom_ids, cam.height, cam.width, cam.fov_deg)
     ref = np.asarray(jax.jit(jax.vmap(lambda o, y: reference.render(xpos, xmat, o, y)))(
         origins, yaw))
-    assert frames.shape == ref.shape == (4, cam.height, cam.width, 3)
-    np.testing.assert_array_equal(frames.reshape(4, -1, 3), rgb)  # render is cast's colours
+    assert ref.shape == (4, cam.height, cam.width, 3)
     nray = cam.directions.shape[0]
     agree = []
     for k in range(len(origins)):

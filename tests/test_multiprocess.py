@@ -1,12 +1,14 @@
 """Several processes, one run (issue 13), on CPU processes of this machine.
 
-2 processes with 4 simulated devices each train like one process with one device (same flags,
-seed and steps: sharded over processes and devices, the run computes what an unsharded one
-does; tests/test_sharding.py checks 8 devices of one process, for eirm); a killed process ends
+2 processes with 4 simulated devices each train eirm like one process with one device (same
+flags, seed and steps: sharded over processes and devices, the env groups, both replays, the
+model's rollouts and the updates compute what an unsharded run computes); a killed process ends
 the run within --peer-timeout-s with a message from the survivor; the run then resumes from its
 last checkpoint (the newest one damaged first, so that --resume falls back to the one before)
-and repeats the killed run's chunk exactly. A process started with other flags, and a run whose
-processes do not all come, end every process with a message.
+and repeats the killed run's chunk exactly; then one process with one device resumes the
+2 x 4-device run's checkpoint (orbax restores it into the one-device layout) and trains on as
+the reference does. A process started with other flags, and a run whose processes do not all
+come, end every process with a message.
 
 CPU collectives between processes use gloo, jax 0.10's default: nothing to set. Every wait has a
 timeout, and every process started here is killed (by its pid) when a test ends. Compilation is
@@ -27,14 +29,15 @@ import time
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
-FLAGS = ["--scene", "office", "--algo", "sac", "--noise", "high", "--inject", "off",
+FLAGS = ["--scene", "office", "--algo", "eirm", "--noise", "high", "--inject", "off",
          "--image-height", "8", "--image-width", "10", "--num-envs", "8",
          "--iterations-per-chunk", "4", "--updates-per-iteration", "2", "--warmup-steps", "8",
-         "--buffer-size", "400", "--batch-size", "32", "--latent-size", "16",
-         "--hidden-sizes", "32", "32", "--channels", "4", "4", "4", "--checkpoint-every", "1",
-         "--eval-episodes", "0"]
+         "--buffer-size", "400", "--virtual-buffer-size", "160", "--batch-size", "32",
+         "--model-batch-size", "16", "--rollout-batch", "16", "--real-ratio", "0.5",
+         "--latent-size", "16", "--hidden-sizes", "32", "32", "--model-hidden", "32", "32",
+         "--channels", "4", "4", "4", "--checkpoint-every", "1", "--eval-episodes", "0"]
 CHUNK_STEPS = 4 * 8
-REFERENCE_CHUNKS = 5
+REFERENCE_CHUNKS = 6
 TIMING = ("env_steps_per_s", "wall_s")
 
 
@@ -165,7 +168,7 @@ def test_two_processes_train_like_one_survive_a_killed_process_and_resume(tmp_pa
     assert "--resume" in said
     before = _rows(run)
     latest = max(int(d.name) for d in (run / "checkpoints").iterdir() if d.name.isdigit())
-    assert len(before) >= latest >= 2 and latest + 1 <= REFERENCE_CHUNKS
+    assert len(before) >= latest >= 2 and latest + 2 <= REFERENCE_CHUNKS
     # damage the newest checkpoint: one of process 1's array files, cut in half
     victim = max((run / "checkpoints" / str(latest) / "state").glob("ocdbt.process_1/d/*"),
                  key=lambda f: f.stat().st_size)
@@ -192,6 +195,20 @@ def test_two_processes_train_like_one_survive_a_killed_process_and_resume(tmp_pa
     for i, row in enumerate(rows):  # 2 x 4 devices = 1 x 1 (up to the order of reductions)
         assert _same(row, ref[i], rel=1e-4) == [], (i, _same(row, ref[i], rel=1e-4))
     assert any(r["loss_critic"] is not None for r in rows)  # learning happened in the rows
+    assert any(r["pl_mean"] is not None for r in rows)  # and the world model's monitor ran
+
+    # the checkpoint moves between layouts: the 2 x 4-device run goes on in one process with
+    # one device (orbax reshards it; the programs are the reference's, from the persistent
+    # cache), and its next chunk is the reference's
+    moved = launched("moved")
+    moved.start(FLAGS + ["--total-steps", str((latest + 2) * CHUNK_STEPS), "--out", str(run),
+                         "--resume"], devices=1)
+    assert moved.wait(0, timeout=300) == 0, moved.logs()
+    assert f"resumed from {run / 'checkpoints' / str(latest + 1)}" in moved.out(0), moved.logs()
+    rows = _rows(run)
+    assert [r["step"] for r in rows] == [CHUNK_STEPS * (i + 1) for i in range(latest + 2)]
+    assert _same(rows[-1], ref[latest + 1], rel=1e-4) == [], _same(rows[-1], ref[latest + 1],
+                                                                   rel=1e-4)
 
 
 def test_a_process_with_other_flags_or_a_missing_process_ends_the_run(tmp_path, launched):
