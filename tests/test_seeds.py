@@ -13,45 +13,37 @@ import pytest
 from eirm_jax.config import SEED_CONVS, TrainConfig, resolve
 from eirm_jax.trainer import build
 from eirm_jax.trainer import Trainer
-from experiments.reproduce import SMOKE
 
-# The reproduction smoke's eirm run (tests/test_reproduce.py), so that the single-seed program
-# is the one that test compiles: a persistent-cache hit when it ran first (its file goes first).
-# Its first chunk is the warm-up's random actions; the second one's updates are compared.
-CONFIG = dict(SMOKE, scene="office", algo="eirm", out="unused")
-assert CONFIG["warmup_steps"] <= CONFIG["iterations_per_chunk"] * CONFIG["num_envs"]
-CHUNKS = 2
-
-
-def _run(chunk, state):
-    """The metrics of the last of CHUNKS chunks from `state`."""
-    for _ in range(CHUNKS):
-        state, metrics = chunk(state)
-    return {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+CONFIG = dict(scene="office", algo="eirm", noise="normal", inject="off", image_height=8,
+              image_width=10, num_envs=4, iterations_per_chunk=6, updates_per_iteration=2,
+              warmup_steps=8, buffer_size=200, batch_size=16, model_batch_size=8,
+              rollout_batch=8, latent_size=8, hidden_sizes=(16,), model_hidden=(16,),
+              channels=(4, 4, 4), total_steps=24, out="unused")
 
 
 def _metrics(seeds, seed_conv):
-    """Each seed's metrics of a chunk with updates of the program of all `seeds`, vmapped, the
-    encoders' convolutions run as `seed_conv` says."""
+    """Each seed's metrics of one chunk of the program of all `seeds`, vmapped, the encoders'
+    convolutions run as `seed_conv` says."""
     cfg, _ = resolve(TrainConfig(seeds=",".join(map(str, seeds)), seed_conv=seed_conv,
                                  **CONFIG), "cpu")
     trainer = Trainer(cfg)
     assert trainer.nets.seed_conv == seed_conv
     init, chunk, keys, _ = build(trainer, seeds, 1)
-    return _run(chunk, init(keys))
+    _, metrics = chunk(init(keys))
+    return {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
 
 
 @functools.lru_cache(maxsize=None)
 def _single_seed_metrics(seeds):
-    """Each seed's metrics of a chunk with updates of the single-seed program (the seed is its
-    key)."""
+    """Each seed's metrics of one chunk of the single-seed program (the seed is its key)."""
     cfg, _ = resolve(TrainConfig(**CONFIG), "cpu")
     trainer = Trainer(cfg)
     assert trainer.nets.seed_conv == "none"
     init, chunk, _, _ = build(trainer, (0,), 1)  # one compilation serves every seed
     out = []
     for seed in seeds:
-        out.append(_run(chunk, init(jax.random.PRNGKey(seed))))
+        _, metrics = chunk(init(jax.random.PRNGKey(seed)))
+        out.append({k: np.asarray(v) for k, v in jax.device_get(metrics).items()})
     assert trainer.traces["chunk"] == 1
     return out
 
