@@ -193,7 +193,8 @@ def test_two_processes_train_like_one_survive_a_killed_process_and_resume(tmp_pa
     ref = _rows(reference)
     assert len(ref) == REFERENCE_CHUNKS
     for i, row in enumerate(rows):  # 2 x 4 devices = 1 x 1 (up to the order of reductions)
-        assert _same(row, ref[i], rel=1e-4) == [], (i, _same(row, ref[i], rel=1e-4))
+        bad = _same(row, ref[i], rel=1e-4)
+        assert bad == [], (i, bad)
     assert any(r["loss_critic"] is not None for r in rows)  # learning happened in the rows
     assert any(r["pl_mean"] is not None for r in rows)  # and the world model's monitor ran
 
@@ -207,8 +208,8 @@ def test_two_processes_train_like_one_survive_a_killed_process_and_resume(tmp_pa
     assert f"resumed from {run / 'checkpoints' / str(latest + 1)}" in moved.out(0), moved.logs()
     rows = _rows(run)
     assert [r["step"] for r in rows] == [CHUNK_STEPS * (i + 1) for i in range(latest + 2)]
-    assert _same(rows[-1], ref[latest + 1], rel=1e-4) == [], _same(rows[-1], ref[latest + 1],
-                                                                   rel=1e-4)
+    bad = _same(rows[-1], ref[latest + 1], rel=1e-4)
+    assert bad == [], bad
 
 
 def test_a_process_with_other_flags_or_a_missing_process_ends_the_run(tmp_path, launched):
