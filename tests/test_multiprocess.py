@@ -46,7 +46,8 @@ def _env(devices):
     return {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO),
             "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices} "
                          "--xla_backend_optimization_level=0 "
-                         "--xla_llvm_disable_expensive_passes=true",
+                         "--xla_llvm_disable_expensive_passes=true "
+                         "--xla_cpu_use_fusion_emitters=false",  # (conftest.py says why)
             # the resumption compiles what the first run compiled: from the persistent cache
             "JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}
 
