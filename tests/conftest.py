@@ -5,8 +5,9 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Compiling dominates the suite. LLVM at -O1 compiles the programs about 20 % faster than the
 # default -O2 with no slower execution here (measured on the learning test, session 4), and
-# XLA:CPU's older loop emitters instead of its MLIR fusion emitters about 40 % faster again
-# with no slower execution (session 25, BENCHMARKS.md "The suite's XLA:CPU flags"). The
+# XLA:CPU's older loop emitters instead of its MLIR fusion emitters compile an env program
+# about 40 % faster again and a training chunk about 18 %, with no slower execution (session
+# 25, BENCHMARKS.md "The suite's XLA:CPU flags"). The
 # subprocesses of the tests add CHEAP_COMPILE to their own flags.
 CHEAP_COMPILE = "--xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true "
