@@ -31,11 +31,9 @@ def small_overrides():
 # The files that take longest (BENCHMARKS.md, "The test suite on CPU") go first: with
 # --dist loadfile each file runs on one worker, and a long file started last would keep the
 # run going alone while the other worker idles.
-# Ordered by their times in session 25's cold suite (seconds, this CPU): envs 367, train 359,
-# reproduce 305, fused_camera 260, multiprocess 245, multiscene 242, seeds 215, notebooks 115.
-LONGEST_FIRST = ("test_envs.py", "test_train.py", "test_reproduce.py", "test_fused_camera.py",
-                 "test_multiprocess.py", "test_multiscene.py", "test_seeds.py",
-                 "test_notebooks.py", "test_rollouts.py", "test_deploy.py", "test_sharding.py")
+LONGEST_FIRST = ("test_reproduce.py", "test_train.py", "test_multiprocess.py",
+                 "test_multiscene.py", "test_seeds.py", "test_sharding.py", "test_notebooks.py",
+                 "test_envs.py")
 
 
 def pytest_collection_modifyitems(config, items):
