@@ -7,8 +7,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # default -O2 with no slower execution here (measured on the learning test, session 4), and
 # XLA:CPU's older loop emitters instead of its MLIR fusion emitters compile an env program
 # about 40 % faster again and a training chunk about 18 %, with no slower execution (session
-# 25, BENCHMARKS.md "The suite's XLA:CPU flags"). The
-# subprocesses of the tests add CHEAP_COMPILE to their own flags.
+# 25, BENCHMARKS.md "The suite's XLA:CPU flags"). The subprocess tests that set their own
+# XLA_FLAGS (test_sharding.py, test_multiprocess.py) write this flag into them too.
 CHEAP_COMPILE = "--xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true "
                       f"--xla_backend_optimization_level=1 {CHEAP_COMPILE}")
