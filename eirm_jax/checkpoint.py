@@ -66,7 +66,8 @@ class Checkpointer:
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
                                                  enable_async_checkpointing=False),
-            item_handlers={"state": ocp.StandardCheckpointHandler(),
+            # the PyTree handler (the standard one's own format) can read a subset: `only`
+            item_handlers={"state": ocp.PyTreeCheckpointHandler(),
                            "meta": ocp.JsonCheckpointHandler()})
 
     def latest_step(self) -> Optional[int]:
@@ -80,7 +81,7 @@ class Checkpointer:
         packed = {k: v for k, v in _pack(state).items() if not k.startswith(tuple(skip))}
         meta = dict(meta, skipped=list(skip))
         self.manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(packed), meta=ocp.args.JsonSave(meta)))
+            state=ocp.args.PyTreeSave(packed), meta=ocp.args.JsonSave(meta)))
         self.manager.wait_until_finished()  # every process's shards are written and renamed
         if jax.process_index() == 0:
             d = self.step_dir(step)
@@ -110,10 +111,12 @@ class Checkpointer:
                 raise DamagedCheckpoint(f"{where}: {name} has {f.stat().st_size} of the "
                                         f"{size} bytes written")
 
-    def restore(self, step: int, like: Any, need_all: bool = False) -> tuple[Any, dict]:
+    def restore(self, step: int, like: Any, need_all: bool = False,
+                only: Optional[tuple[str, ...]] = None) -> tuple[Any, dict]:
         """Restores into the structure, shapes, dtypes and shardings of `like` (a state or its
         eval_shape). Leaves the checkpoint skipped keep `like`'s values, unless `need_all`
-        refuses them."""
+        refuses them. `only` (leaf path prefixes, e.g. `(".params",)`) reads just those leaves;
+        every other leaf keeps `like`'s value (an evaluation reads no replay buffer)."""
         self.verify(step)
         where = f"checkpoint step {step} in {self.directory}"
         try:
@@ -128,12 +131,16 @@ class Checkpointer:
                 f"{where} was written without {list(skipped)} "
                 "(--checkpoint-buffers False): it can be evaluated, not resumed")
         template = {k: v for k, v in _pack(like).items() if not k.startswith(skipped)}
+        if only is not None:
+            template = {k: v for k, v in template.items() if _under(k, only)}
         try:
             stored = dict(self.manager.item_metadata(step)["state"].items())  # key: ArrayMetadata
         except Exception as e:
             raise DamagedCheckpoint(f"{where} is damaged: its array metadata is unreadable "
                                     f"({type(e).__name__})") from None
         missing = sorted(set(template) - set(stored))
+        if only is not None and not template:
+            raise CheckpointError(f"{where} holds no leaf under {list(only)}")
         wrong = [f"{k}: stored {tuple(stored[k].shape)} {stored[k].dtype}, expected "
                  f"{np.shape(x)} {x.dtype}" for k, x in template.items() if k in stored
                  and (tuple(stored[k].shape) != np.shape(x) or stored[k].dtype != x.dtype)]
@@ -147,7 +154,10 @@ class Checkpointer:
         try:
             with _quiet_orbax():
                 out = self.manager.restore(step, args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+                    state=ocp.args.PyTreeRestore(
+                        abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(
+                            abstract), partial_restore=only is not None),
+                    meta=ocp.args.JsonRestore()))
         except Exception as e:  # orbax raises many types; name the step and the cause
             cause = str(e).splitlines()[0].split(" See full TensorStore details")[0][:300]
             raise DamagedCheckpoint(f"{where} is damaged: its contents are unreadable "
@@ -255,6 +265,12 @@ class _quiet_orbax:
 
         gc.collect()  # the abandoned coroutines are reported when collected
         sys.unraisablehook = self.hook
+
+
+def _under(key: str, prefixes: tuple[str, ...]) -> bool:
+    """Whether the leaf path `key` (a `keystr`) lies under one of `prefixes`."""
+    return any(key == p or key.startswith(p + ".") or key.startswith(p + "[")
+               for p in prefixes)
 
 
 def _place(value: np.ndarray, like):

@@ -257,10 +257,19 @@ def load_run_config(run):
     return config
 
 
+POLICY_LEAVES = (".params", ".model.params")
+"""What a test of a trained run reads of its `TrainState`: the agent's parameters and the world
+model's (the monitor's ensemble and its normalisers)."""
+
+
 def restore_run(run, config, checkpoint=None):
     """(trainer, state, checkpoint number, its meta) of `run` trained with `config`: checkpoint
-    `checkpoint` (default the newest) restored into the programs of a run just trained. No
-    checkpoints/ directory or an unknown number raises `CheckpointError` naming the allowed."""
+    `checkpoint` (default the newest), the trainer those of a run just trained. Only
+    `POLICY_LEAVES` are read and placed; every other leaf of the returned state (replay
+    buffers, optimiser states, the env state) is its `jax.ShapeDtypeStruct`, so that a test
+    reads no replay buffer and compiles no training program (the template is the init's
+    eval_shape). No checkpoints/ directory or an unknown number raises `CheckpointError` naming
+    the allowed."""
     from eirm_jax.checkpoint import CheckpointError, Checkpointer
     from eirm_jax.trainer import programs
 
@@ -276,7 +285,7 @@ def restore_run(run, config, checkpoint=None):
         raise CheckpointError(f"--checkpoint={number!r} is invalid; allowed: "
                               f"{', '.join(map(str, steps)) or 'none (no checkpoint written)'}")
     try:
-        state, meta = checkpointer.restore(number, init(keys))
+        state, meta = checkpointer.restore(number, jax.eval_shape(init, keys), only=POLICY_LEAVES)
     finally:
         checkpointer.close()
     return trainer, state, number, meta

@@ -57,14 +57,15 @@ def main(argv=None) -> list[dict]:
             raise SystemExit(f"--run-seed={args.run_seed!r} is invalid for --run {args.run}; "
                              f"allowed: its one seed, {seeds[0]}")
         trainer, state, _, _ = restore_run(args.run, config)
-        if len(seeds) > 1:  # the seeds' states are stacked on a leading axis
-            state = jax.tree.map(lambda x: x[seeds.index(args.run_seed)], state)
+        params = state.params
+        model = state.model.params if state.model is not None else None
+        if len(seeds) > 1:  # the seeds' parameters are stacked on a leading axis
+            params, model = jax.tree.map(lambda x: x[seeds.index(args.run_seed)], (params, model))
     except CheckpointError as e:
         raise SystemExit(str(e)) from None
     env = envs.make(args.scene, image_height=config.image_height, image_width=config.image_width,
                     noise=config.noise, goal_distance_scale=trainer.goal_distance_scale)
     extent = jnp.asarray(env.rangefinder.extent)
-    model = state.model.params if state.model is not None else None
     e = args.episodes
 
     def episodes(rng):
@@ -74,7 +75,7 @@ def main(argv=None) -> list[dict]:
 
         def body(loop, k):
             s, alive = loop
-            a, _, info = trainer.act(state.params, model, s.obs, k, deterministic=True,
+            a, _, info = trainer.act(params, model, s.obs, k, deterministic=True,
                                      noise_model=s.info["noise_model"])
             n = jax.vmap(env.step)(s, a)
             margin = n.obs["ranges"] - extent

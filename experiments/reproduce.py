@@ -524,10 +524,9 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         for ax in axes:
             ax.text(0.5, 0.5, "no trained method", ha="center", transform=ax.transAxes)
     else:
-        from eirm_jax.checkpoint import Checkpointer, load_config_json
+        from eirm_jax.checkpoint import load_config_json
         from eirm_jax.config import TrainConfig
-        from eirm_jax.evaluate import make_evaluator
-        from eirm_jax.trainer import programs
+        from eirm_jax.evaluate import make_evaluator, restore_run
 
         import envs
 
@@ -536,12 +535,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         # the episodes, kept: a reused reproduction replots them (named by the run's step)
         cache = d / f"{plan.maze_scene}_traces_{_final_step(d)}.npz"
         if not cache.is_file():
-            trainer, (init, _, keys, _) = programs(config, 1)
-            ck = Checkpointer(d / "checkpoints")
-            try:
-                state, _ = ck.restore(max(ck.manager.all_steps()), init(keys))
-            finally:
-                ck.close()
+            trainer, state, _, _ = restore_run(d, config)  # the newest checkpoint
             pick = (lambda x: x[0]) if len(config.seed_list) > 1 else (lambda x: x)  # noqa: E731
             params = jax.tree.map(pick, state.params)
             mp = jax.tree.map(pick, state.model.params) if state.model is not None else None

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eirm_jax.checkpoint import FILES, CheckpointError, Checkpointer, DamagedCheckpoint
+from eirm_jax.checkpoint import FILES, CheckpointError, Checkpointer, DamagedCheckpoint, _under
 
 
 def _state(scale):
@@ -113,3 +113,27 @@ def test_no_intact_checkpoint_and_other_configs_are_refused(written, tmp_path):
     assert not isinstance(e.value, DamagedCheckpoint)
     assert "checkpoint step 2" in str(e.value) and "different config" in str(e.value)
     assert ck.manager.all_steps() == [1, 2]
+
+
+def test_only_reads_the_leaves_named_and_leaves_the_rest_to_the_template(written):
+    """An evaluation's restore (`only`, leaf path prefixes as `jax.tree_util.keystr` writes
+    them): the leaves under the prefixes named are read, every other leaf is the template's own
+    (here its eval_shape); a leaf named that the checkpoint lacks, or prefixes that name nothing,
+    are refused."""
+    like = jax.eval_shape(lambda: {**_state(0.0), "params_extra": jnp.zeros(2)})
+    assert _under("['params']", ("['params']",)) and _under(".a.b['c']", (".a.b",))
+    assert not _under("['params_extra']", ("['params']",)) and not _under(".ab", (".a",))
+    ck = Checkpointer(written)
+    try:
+        state, meta = ck.restore(2, {k: v for k, v in like.items() if k != "params_extra"},
+                                 only=("['params']",))
+        assert meta["chunk"] == 2
+        np.testing.assert_array_equal(np.asarray(state["params"]), 2.0 * np.arange(3000))
+        assert state["buffer"]["frames"] is like["buffer"]["frames"]  # not read
+        assert isinstance(state["buffer"]["frames"], jax.ShapeDtypeStruct)
+        with pytest.raises(CheckpointError, match=r"does not fit .*params_extra"):
+            ck.restore(2, like, only=("['params_extra']",))  # named, and not in the checkpoint
+        with pytest.raises(CheckpointError, match=r"holds no leaf under \["):
+            ck.restore(2, like, only=("['moon']",))
+    finally:
+        ck.close()
