@@ -137,3 +137,28 @@ def test_only_reads_the_leaves_named_and_leaves_the_rest_to_the_template(written
             ck.restore(2, like, only=("['moon']",))
     finally:
         ck.close()
+
+
+def test_a_checkpoint_of_the_standard_handler_still_restores(tmp_path):
+    """Checkpoints written before session 26 (orbax's StandardSave, no file record) restore
+    whole, and in part, through today's PyTree handler."""
+    import orbax.checkpoint as ocp
+
+    from eirm_jax.checkpoint import _pack
+
+    old = ocp.CheckpointManager(tmp_path, item_handlers={
+        "state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()})
+    old.save(4, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(_state(3.0))),
+                                        meta=ocp.args.JsonSave({"chunk": 4, "skipped": []})))
+    old.wait_until_finished()
+    old.close()
+    ck = Checkpointer(tmp_path)
+    try:
+        state, meta = ck.restore(4, _state(0.0))
+        assert meta["chunk"] == 4
+        np.testing.assert_array_equal(np.asarray(state["params"]), 3.0 * np.arange(3000))
+        np.testing.assert_array_equal(np.asarray(state["buffer"]["frames"]), 3)
+        part, _ = ck.restore(4, jax.eval_shape(lambda: _state(0.0)), only=("['params']",))
+        np.testing.assert_array_equal(np.asarray(part["params"]), 3.0 * np.arange(3000))
+    finally:
+        ck.close()
