@@ -1,8 +1,10 @@
 """Seeds as a vmap axis: a program of two vmapped seeds gives each seed the metrics of its own
 single-seed program. With several seeds the encoder's convolutions run as --seed-conv says: a
 loop of plain convolutions under vmap (eirm_jax.networks.unrolled_under_vmap) or patches times
-kernels batched over the seeds (eirm_jax.networks.PatchConv); this checks that each, its
-gradients and the rest of the vmapped iteration compute what the single-seed program computes."""
+kernels batched over the seeds (eirm_jax.networks.PatchConv). The whole vmapped iteration is
+compared once, with the GPU preset's "unrolled"; each --seed-conv's encoder, its z and its
+parameter gradients, is compared with one seed's encoder on its own (an encoder-sized program:
+the rest of the iteration does not depend on --seed-conv)."""
 
 import functools
 
@@ -48,8 +50,8 @@ def _single_seed_metrics(seeds):
     return out
 
 
-@pytest.mark.parametrize("seed_conv", SEED_CONVS)
-def test_vmapped_seeds_match_single_seed_programs(seed_conv):
+def test_vmapped_seeds_match_single_seed_programs():
+    seed_conv = "unrolled"
     both = _metrics((0, 1), seed_conv)
     for seed, single in enumerate(_single_seed_metrics((0, 1))):
         for key, ref in single.items():
@@ -59,6 +61,32 @@ def test_vmapped_seeds_match_single_seed_programs(seed_conv):
             assert worst < 1e-3, (seed_conv, seed, key, worst)
     # the two seeds differ: the test compares distinct programs' results
     assert not np.allclose(both["loss/critic"][0], both["loss/critic"][1])
+
+
+def test_each_seed_conv_encodes_as_one_seeds_encoder():
+    """`Networks.encode` under a vmap over two parameter sets, for every --seed-conv: z and the
+    encoder's parameter gradients of each seed are those of the single-seed encoder ("none")."""
+    from eirm_jax.networks import make_networks
+
+    def nets(seed_conv):
+        return make_networks((4, 4, 4), 8, (16,), seed_conv=seed_conv)
+
+    images = jax.random.randint(jax.random.PRNGKey(0), (2, 4, 3, 8, 10, 3), 0, 256
+                                ).astype(np.uint8)  # (seed, batch, stack, H, W, RGB)
+    params = jax.vmap(nets("none").encoder.init, in_axes=(0, None))(
+        jax.random.split(jax.random.PRNGKey(1), 2), images[0])
+
+    def encoded(n, p, x):
+        return n.encode(p, x), jax.grad(lambda p: (n.encode(p, x) ** 2).sum())(p)
+
+    single = jax.jit(functools.partial(encoded, nets("none")))  # one program for both seeds
+    ref = [single(jax.tree.map(lambda v: v[i], params), images[i]) for i in range(2)]
+    assert not np.allclose(ref[0][0], ref[1][0])  # two distinct parameter sets
+    for seed_conv in SEED_CONVS:
+        got = jax.jit(jax.vmap(functools.partial(encoded, nets(seed_conv))))(params, images)
+        for i in range(2):
+            for r, g in zip(jax.tree.leaves(ref[i]), jax.tree.leaves(got)):
+                np.testing.assert_allclose(g[i], r, rtol=2e-4, atol=2e-5, err_msg=seed_conv)
 
 
 @pytest.mark.parametrize("kernel_size", (3, 5))
