@@ -613,6 +613,9 @@ class Trainer:
                                       c.dual_lr)
             return ts.replace(beta=beta), m
 
+        # jitted, so that `skip` (which needs the metrics' shapes) and `cond` share one trace
+        learn = jax.jit(learn)
+
         def skip(ts):
             shapes = jax.eval_shape(learn, ts)[1]
             return ts, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
