@@ -133,14 +133,15 @@ class Checkpointer:
         template = {k: v for k, v in _pack(like).items() if not k.startswith(skipped)}
         if only is not None:
             template = {k: v for k, v in template.items() if _under(k, only)}
+            if not template:
+                raise CheckpointError(f"{where}: the state to restore holds no leaf under "
+                                      f"{list(only)}")
         try:
             stored = dict(self.manager.item_metadata(step)["state"].items())  # key: ArrayMetadata
         except Exception as e:
             raise DamagedCheckpoint(f"{where} is damaged: its array metadata is unreadable "
                                     f"({type(e).__name__})") from None
         missing = sorted(set(template) - set(stored))
-        if only is not None and not template:
-            raise CheckpointError(f"{where} holds no leaf under {list(only)}")
         wrong = [f"{k}: stored {tuple(stored[k].shape)} {stored[k].dtype}, expected "
                  f"{np.shape(x)} {x.dtype}" for k, x in template.items() if k in stored
                  and (tuple(stored[k].shape) != np.shape(x) or stored[k].dtype != x.dtype)]

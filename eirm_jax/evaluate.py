@@ -215,6 +215,16 @@ class EvalConfig:
     """Every how many decision steps a video frame is drawn (the last step always is)."""
 
 
+def policy_params(state, seed_index=None):
+    """(agent parameters, world-model parameters or None) of a `TrainState`; `seed_index` picks
+    one seed of a seed-stacked state (a run of several seeds), None takes the state as it is."""
+    params = state.params
+    model = state.model.params if state.model is not None else None
+    if seed_index is not None:
+        params, model = jax.tree.map(lambda x: x[seed_index], (params, model))
+    return params, model
+
+
 def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> list[dict]:
     """One `evaluator` pass per seed of a (seed-stacked when several) `TrainState` under the
     noise regime `noise`: a row each of `fields` and the summary. Episode keys are
@@ -225,9 +235,7 @@ def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> 
     regime = jnp.int32(noise_lib.regime_index(noise))
     rows = []
     for i, seed in enumerate(seeds):
-        pick = (lambda x: x[i]) if len(seeds) > 1 else (lambda x: x)  # noqa: E731
-        params = jax.tree.map(pick, state.params)
-        mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
+        params, mp = policy_params(state, i if len(seeds) > 1 else None)
         totals, _ = evaluator(params, mp, jax.random.PRNGKey(10_000 + seed + step), regime)
         rows.append(dict(step=step, seed=seed, noise=noise, **fields, **summarize(totals)))
     return rows
@@ -343,10 +351,9 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
         from eirm_jax.video import write_video
 
         evaluate, env = make_evaluator(trainer, ec.video_episodes, scenes[0], record=True)
-        pick = (lambda x: x[0]) if len(seeds) > 1 else (lambda x: x)  # noqa: E731
-        mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
+        params, mp = policy_params(state, 0 if len(seeds) > 1 else None)
         rng = jax.random.PRNGKey(10_000 + seeds[0] + env_step)
-        totals, traces = evaluate(jax.tree.map(pick, state.params), mp, rng,
+        totals, traces = evaluate(params, mp, rng,
                                   jnp.int32(noise_lib.regime_index(noises[0])))
         write_video(ec.video, env, totals, traces, config.alert_limit,
                     f"{config.algo} (seed {seeds[0]}, step {env_step:,}), {scenes[0]}, {noises[0]}",

@@ -28,7 +28,7 @@ def main(argv=None) -> list[dict]:
     from envs import noise as noise_lib
     from eirm_jax.checkpoint import CheckpointError
     from eirm_jax.config import SHIELD_FALLBACKS
-    from eirm_jax.evaluate import load_run_config, restore_run
+    from eirm_jax.evaluate import load_run_config, policy_params, restore_run
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", required=True)
@@ -57,10 +57,9 @@ def main(argv=None) -> list[dict]:
             raise SystemExit(f"--run-seed={args.run_seed!r} is invalid for --run {args.run}; "
                              f"allowed: its one seed, {seeds[0]}")
         trainer, state, _, _ = restore_run(args.run, config)
-        params = state.params
-        model = state.model.params if state.model is not None else None
-        if len(seeds) > 1:  # the seeds' parameters are stacked on a leading axis
-            params, model = jax.tree.map(lambda x: x[seeds.index(args.run_seed)], (params, model))
+        # several seeds' parameters are stacked on a leading axis
+        params, model = policy_params(state, seeds.index(args.run_seed) if len(seeds) > 1
+                                      else None)
     except CheckpointError as e:
         raise SystemExit(str(e)) from None
     env = envs.make(args.scene, image_height=config.image_height, image_width=config.image_width,

@@ -526,7 +526,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
     else:
         from eirm_jax.checkpoint import load_config_json
         from eirm_jax.config import TrainConfig
-        from eirm_jax.evaluate import make_evaluator, restore_run
+        from eirm_jax.evaluate import make_evaluator, policy_params, restore_run
 
         import envs
 
@@ -536,9 +536,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         cache = d / f"{plan.maze_scene}_traces_{_final_step(d)}.npz"
         if not cache.is_file():
             trainer, state, _, _ = restore_run(d, config)  # the newest checkpoint
-            pick = (lambda x: x[0]) if len(config.seed_list) > 1 else (lambda x: x)  # noqa: E731
-            params = jax.tree.map(pick, state.params)
-            mp = jax.tree.map(pick, state.model.params) if state.model is not None else None
+            params, mp = policy_params(state, 0 if len(config.seed_list) > 1 else None)
             # the maze zero-shot test's own program (kept on the trainer): no new compilation
             evaluate = make_evaluator(trainer, plan.maze_episodes, plan.maze_scene)[0]
             saved = {}
