@@ -215,12 +215,13 @@ class EvalConfig:
     """Every how many decision steps a video frame is drawn (the last step always is)."""
 
 
-def policy_params(state, seed_index=None):
-    """(agent parameters, world-model parameters or None) of a `TrainState`; `seed_index` picks
-    one seed of a seed-stacked state (a run of several seeds), None takes the state as it is."""
+def policy_params(state, num_seeds: int, seed_index: int = 0):
+    """(agent parameters, world-model parameters or None) of seed `seed_index` of a `TrainState`
+    trained with `num_seeds` seeds: a run of several seeds stacks them on a leading axis, a run of
+    one does not."""
     params = state.params
     model = state.model.params if state.model is not None else None
-    if seed_index is not None:
+    if num_seeds > 1:
         params, model = jax.tree.map(lambda x: x[seed_index], (params, model))
     return params, model
 
@@ -235,7 +236,7 @@ def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> 
     regime = jnp.int32(noise_lib.regime_index(noise))
     rows = []
     for i, seed in enumerate(seeds):
-        params, mp = policy_params(state, i if len(seeds) > 1 else None)
+        params, mp = policy_params(state, len(seeds), i)
         totals, _ = evaluator(params, mp, jax.random.PRNGKey(10_000 + seed + step), regime)
         rows.append(dict(step=step, seed=seed, noise=noise, **fields, **summarize(totals)))
     return rows
@@ -351,7 +352,7 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
         from eirm_jax.video import write_video
 
         evaluate, env = make_evaluator(trainer, ec.video_episodes, scenes[0], record=True)
-        params, mp = policy_params(state, 0 if len(seeds) > 1 else None)
+        params, mp = policy_params(state, len(seeds))
         rng = jax.random.PRNGKey(10_000 + seeds[0] + env_step)
         totals, traces = evaluate(params, mp, rng,
                                   jnp.int32(noise_lib.regime_index(noises[0])))

@@ -57,9 +57,8 @@ def main(argv=None) -> list[dict]:
             raise SystemExit(f"--run-seed={args.run_seed!r} is invalid for --run {args.run}; "
                              f"allowed: its one seed, {seeds[0]}")
         trainer, state, _, _ = restore_run(args.run, config)
-        # several seeds' parameters are stacked on a leading axis
-        params, model = policy_params(state, seeds.index(args.run_seed) if len(seeds) > 1
-                                      else None)
+        index = seeds.index(args.run_seed) if args.run_seed is not None else 0
+        params, model = policy_params(state, len(seeds), index)
     except CheckpointError as e:
         raise SystemExit(str(e)) from None
     env = envs.make(args.scene, image_height=config.image_height, image_width=config.image_width,

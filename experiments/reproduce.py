@@ -536,7 +536,7 @@ def fig8(plan: Plan, path: pathlib.Path) -> None:
         cache = d / f"{plan.maze_scene}_traces_{_final_step(d)}.npz"
         if not cache.is_file():
             trainer, state, _, _ = restore_run(d, config)  # the newest checkpoint
-            params, mp = policy_params(state, 0 if len(config.seed_list) > 1 else None)
+            params, mp = policy_params(state, len(config.seed_list))
             # the maze zero-shot test's own program (kept on the trainer): no new compilation
             evaluate = make_evaluator(trainer, plan.maze_episodes, plan.maze_scene)[0]
             saved = {}
