@@ -200,6 +200,10 @@ class EvalConfig:
     """A controller's seeds (its sampling and the episode keys); a run tests its own seeds."""
     checkpoint: Optional[int] = None
     """Checkpoint number (the chunk it was written after); default the latest."""
+    episode_key: Optional[int] = None
+    """Draw seed s's test episodes from PRNGKey(EPISODE_KEY + s): another sample of the same
+    agent. Default a run's own keys, 10,000 + env step (its final evaluation repeats), and
+    10,000 for a controller. Each row records the key it used."""
     out: Optional[str] = None
     """JSON-lines file for the results (replaced atomically); default <run>/test.jsonl, or
     <controller>_test.jsonl in the working directory."""
@@ -226,18 +230,20 @@ def policy_params(state, num_seeds: int, seed_index: int = 0):
     return params, model
 
 
-def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, **fields) -> list[dict]:
+def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, key_base: int | None = None,
+                   **fields) -> list[dict]:
     """One `evaluator` pass per seed of a (seed-stacked when several) `TrainState` under the
     noise regime `noise`: a row each of `fields` and the summary. Episode keys are
-    10,000 + seed + env step, for the training run's evaluations and the test command's
-    alike."""
+    PRNGKey(key_base + seed), with `key_base` 10,000 + env step unless given: the training
+    run's evaluations and the test command's alike."""
     from envs import noise as noise_lib
 
     regime = jnp.int32(noise_lib.regime_index(noise))
+    base = 10_000 + step if key_base is None else key_base
     rows = []
     for i, seed in enumerate(seeds):
         params, mp = policy_params(state, len(seeds), i)
-        totals, _ = evaluator(params, mp, jax.random.PRNGKey(10_000 + seed + step), regime)
+        totals, _ = evaluator(params, mp, jax.random.PRNGKey(base + seed), regime)
         rows.append(dict(step=step, seed=seed, noise=noise, **fields, **summarize(totals)))
     return rows
 
@@ -304,7 +310,8 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
     """Restores the checkpoint and evaluates every (scene, noise, seed); returns the rows.
 
     Episode keys follow the training run's own evaluations (10,000 + seed + env step), so the
-    training noise at the final checkpoint repeats the run's final evaluation."""
+    training noise at the final checkpoint repeats the run's final evaluation; `episode_key`
+    draws another sample (PRNGKey(episode_key + seed))."""
     from envs import noise as noise_lib
     from eirm_jax.checkpoint import write_text_atomic
     from eirm_jax.config import refuse
@@ -314,6 +321,9 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
     for f in ("video_episodes", "video_stride"):
         if not isinstance(getattr(ec, f), int) or getattr(ec, f) <= 0:
             refuse(f, getattr(ec, f), "a positive integer")
+    if ec.episode_key is not None and (not isinstance(ec.episode_key, int)
+                                       or not 0 <= ec.episode_key < 2 ** 31):
+        refuse("episode_key", ec.episode_key, "an integer in [0, 2**31)")
     if ec.video is not None:
         from eirm_jax.video import check_video_path
 
@@ -335,12 +345,14 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
     env_step = int(meta["step"])
     log(f"{config.algo} from {ckpt_dir / str(number)} (env step {env_step:,}): "
         f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")
+    base = 10_000 + env_step if ec.episode_key is None else ec.episode_key
     rows = []
     for scene in scenes:
         evaluate = make_evaluator(trainer, ec.episodes, scene)[0]  # one compilation per scene
         for noise in noises:
-            for row in evaluate_seeds(evaluate, state, seeds, env_step, noise, scene=scene,
-                                      algo=config.algo):
+            for row in evaluate_seeds(evaluate, state, seeds, env_step, noise, key_base=base,
+                                      scene=scene, algo=config.algo):
+                row["episode_key"] = base + row["seed"]
                 rows.append(row)
                 log(f"{scene:>8} {noise:>7} seed {row['seed']}: SR {row['success_rate']:.2f}  "
                     f"CR {row['collision_rate']:.2f}  AV {row['average_velocity']:.2f} m/s  "
@@ -353,7 +365,7 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
 
         evaluate, env = make_evaluator(trainer, ec.video_episodes, scenes[0], record=True)
         params, mp = policy_params(state, len(seeds))
-        rng = jax.random.PRNGKey(10_000 + seeds[0] + env_step)
+        rng = jax.random.PRNGKey(base + seeds[0])
         totals, traces = evaluate(params, mp, rng,
                                   jnp.int32(noise_lib.regime_index(noises[0])))
         write_video(ec.video, env, totals, traces, config.alert_limit,
@@ -396,6 +408,7 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
     height, width = parse_camera("camera", ec.camera)
     log(f"{ec.controller}: {ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise "
         f"level, camera {height}x{width}")
+    base = 10_000 if ec.episode_key is None else ec.episode_key
     rows = []
     for scene in scenes:
         evaluate, _ = make_controller_evaluator(ec.controller, scene, ec.episodes,
@@ -405,11 +418,11 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
             regime = jnp.int32(noise_lib.regime_index(noise))
             for seed in seeds:
                 t0 = time.perf_counter()
-                totals, _ = evaluate(jax.random.PRNGKey(10_000 + seed), regime)
+                totals, _ = evaluate(jax.random.PRNGKey(base + seed), regime)
                 totals = jax.block_until_ready(totals)
                 row = dict(step=0, seed=seed, noise=noise, scene=scene, algo=ec.controller,
                            camera=f"{height}x{width}", **summarize(totals),
-                           wall_s=time.perf_counter() - t0)
+                           wall_s=time.perf_counter() - t0, episode_key=base + seed)
                 rows.append(row)
                 log(f"{scene:>8} {noise:>7} seed {seed}: SR {row['success_rate']:.2f}  "
                     f"CR {row['collision_rate']:.2f}  AV {row['average_velocity']:.2f} m/s  "
@@ -424,7 +437,7 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
                                                   image_height=height, image_width=width,
                                                   render=True, record=True,
                                                   controller_config=controller_config)
-        rng = jax.random.PRNGKey(10_000 + seeds[0])
+        rng = jax.random.PRNGKey(base + seeds[0])
         totals, traces = evaluate(rng, jnp.int32(noise_lib.regime_index(noises[0])))
         write_video(ec.video, env, totals, traces, None,
                     f"{ec.controller} (seed {seeds[0]}), {scenes[0]}, {noises[0]}",

@@ -257,11 +257,23 @@ def test_evaluate_cli_repeats_final_eval_and_tests_noise_levels(open_scene, lear
     for key in ("success_rate", "collision_rate", "episode_reward", "mean_steps"):
         assert rows[0][key] == pytest.approx(final[key], rel=1e-5), key
     assert rows[0]["step"] == final["step"]
+    assert rows[0]["episode_key"] == 10_000 + final["step"] + final["seed"]
+    # --episode-key: another sample of the same agent, through the same compiled evaluator
+    samples = []
+    for name in ("other.jsonl", "other_again.jsonl"):
+        assert main(["--run", run_dir, "--noise", "normal", "--episodes", "32",
+                     "--episode-key", "7", "--out", str(tmp_path / name)]) == 0
+        samples.append(json.loads((tmp_path / name).read_text().splitlines()[0]))
+    assert samples[0]["episode_key"] == 7 + samples[0]["seed"]
+    assert samples[0]["episode_reward"] != pytest.approx(rows[0]["episode_reward"], rel=1e-6)
+    assert samples[0] == samples[1]  # the same key, the same episodes
+    assert len(traces) == 1
     capsys.readouterr()
     for args, message in [(["--run", run_dir, "--scenes", "moon"], "--scenes='moon'"),
                           (["--run", run_dir, "--noise", "loud"], "--noise='loud'"),
                           (["--run", run_dir, "--episodes", "0"], "--episodes=0"),
                           (["--run", run_dir, "--checkpoint", "999"], "--checkpoint=999"),
+                          (["--run", run_dir, "--episode-key", "-1"], "--episode-key=-1"),
                           (["--run", str(tmp_path / "nothing")], "not a training output")]:
         assert main(args) == 2, args
         err = capsys.readouterr().err
