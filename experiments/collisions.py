@@ -6,6 +6,7 @@ and for a model-based agent the monitor's predicted cost, EIRM and shield overri
 three actions (NOTES.md: the maze's failures).
 
     python experiments/collisions.py --run DIR --scene maze_forward --episodes 20 [--noise level0]
+        [--run-seed S] [--shield-fallbacks brake] [--epsilon 0.3]
 """
 
 from __future__ import annotations
@@ -40,15 +41,22 @@ def main(argv=None) -> list[dict]:
                     help="which seed of a run of several (vmapped) seeds to test")
     ap.add_argument("--shield-fallbacks", default=None, choices=tuple(SHIELD_FALLBACKS),
                     help="override the run's TrainConfig.shield_fallbacks")
+    ap.add_argument("--epsilon", type=float, default=None,
+                    help="override the run's shield threshold (TrainConfig.epsilon) at test "
+                         "time: a deployment knob, not the trained constraint")
     args = ap.parse_args(argv)
     if args.episodes <= 0:
         raise SystemExit(f"--episodes {args.episodes}: a positive integer is allowed")
+    if args.epsilon is not None and not 0 <= args.epsilon <= 1:
+        raise SystemExit(f"--epsilon {args.epsilon}: 0 <= epsilon <= 1 is allowed")
     if args.scene not in envs.registered():
         raise SystemExit(f"--scene {args.scene!r}: allowed: {', '.join(envs.registered())}")
     try:
         config = load_run_config(args.run)
         if args.shield_fallbacks is not None:
             config = dataclasses.replace(config, shield_fallbacks=args.shield_fallbacks)
+        if args.epsilon is not None:
+            config = dataclasses.replace(config, epsilon=args.epsilon)
         seeds = config.seed_list
         if len(seeds) > 1 and args.run_seed not in seeds:
             raise SystemExit(f"--run-seed={args.run_seed!r} is invalid for --run {args.run}; "
