@@ -55,7 +55,10 @@ def test_fused_camera_renders_each_devices_own_frames():
     the fused camera's kernel runs under `shard_map` on each device's 2 of the 4 frames (not on
     all 4 everywhere, as jit's partitioner would run a Pallas call it cannot split), and the
     frames equal the one-device program's; outside a mesh the kernel sees all 4 frames."""
+    # XLA's backend optimisation off, as for the other subprocess tests: 4 tiny frames run as
+    # fast, and the process took 35 s here against 54-60 s at the default -O2 (session 28)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2 "
+                              "--xla_backend_optimization_level=0 "
                               "--xla_cpu_use_fusion_emitters=false",  # (conftest.py says why)
            "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
     out = subprocess.run([sys.executable, "-c", CAMERA_SCRIPT], capture_output=True, text=True,
