@@ -219,6 +219,17 @@ class EvalConfig:
     """Every how many decision steps a video frame is drawn (the last step always is)."""
 
 
+EPISODE_KEYS = 10_000
+"""Test episodes of seed s are drawn from PRNGKey(EPISODE_KEYS + env step + s) (a controller's:
+env step 0), unless --episode-key names another base."""
+
+
+def episode_key_base(step: int, episode_key: int | None = None) -> int:
+    """The base that seed s's episode key adds s to: `episode_key` if given, else
+    EPISODE_KEYS + `step`."""
+    return EPISODE_KEYS + step if episode_key is None else episode_key
+
+
 def policy_params(state, num_seeds: int, seed_index: int = 0):
     """(agent parameters, world-model parameters or None) of seed `seed_index` of a `TrainState`
     trained with `num_seeds` seeds: a run of several seeds stacks them on a leading axis, a run of
@@ -239,7 +250,7 @@ def evaluate_seeds(evaluator, state, seeds, step: int, noise: str, key_base: int
     from envs import noise as noise_lib
 
     regime = jnp.int32(noise_lib.regime_index(noise))
-    base = 10_000 + step if key_base is None else key_base
+    base = episode_key_base(step, key_base)
     rows = []
     for i, seed in enumerate(seeds):
         params, mp = policy_params(state, len(seeds), i)
@@ -345,7 +356,7 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
     env_step = int(meta["step"])
     log(f"{config.algo} from {ckpt_dir / str(number)} (env step {env_step:,}): "
         f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")
-    base = 10_000 + env_step if ec.episode_key is None else ec.episode_key
+    base = episode_key_base(env_step, ec.episode_key)
     rows = []
     for scene in scenes:
         evaluate = make_evaluator(trainer, ec.episodes, scene)[0]  # one compilation per scene
@@ -408,7 +419,7 @@ def _evaluate_controller(ec: EvalConfig, noises: list[str], log, controller_conf
     height, width = parse_camera("camera", ec.camera)
     log(f"{ec.controller}: {ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise "
         f"level, camera {height}x{width}")
-    base = 10_000 if ec.episode_key is None else ec.episode_key
+    base = episode_key_base(0, ec.episode_key)
     rows = []
     for scene in scenes:
         evaluate, _ = make_controller_evaluator(ec.controller, scene, ec.episodes,

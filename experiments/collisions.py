@@ -28,7 +28,7 @@ def main(argv=None) -> list[dict]:
     import envs
     from envs import noise as noise_lib
     from eirm_jax.checkpoint import CheckpointError
-    from eirm_jax.config import SHIELD_FALLBACKS
+    from eirm_jax.config import SHIELD_FALLBACKS, validate
     from eirm_jax.evaluate import load_run_config, policy_params, restore_run
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -47,8 +47,6 @@ def main(argv=None) -> list[dict]:
     args = ap.parse_args(argv)
     if args.episodes <= 0:
         raise SystemExit(f"--episodes {args.episodes}: a positive integer is allowed")
-    if args.epsilon is not None and not 0 <= args.epsilon <= 1:
-        raise SystemExit(f"--epsilon {args.epsilon}: 0 <= epsilon <= 1 is allowed")
     if args.scene not in envs.registered():
         raise SystemExit(f"--scene {args.scene!r}: allowed: {', '.join(envs.registered())}")
     try:
@@ -57,6 +55,7 @@ def main(argv=None) -> list[dict]:
             config = dataclasses.replace(config, shield_fallbacks=args.shield_fallbacks)
         if args.epsilon is not None:
             config = dataclasses.replace(config, epsilon=args.epsilon)
+            validate(config)  # the trainer's own refusal of a bad epsilon
         seeds = config.seed_list
         if len(seeds) > 1 and args.run_seed not in seeds:
             raise SystemExit(f"--run-seed={args.run_seed!r} is invalid for --run {args.run}; "
@@ -67,7 +66,7 @@ def main(argv=None) -> list[dict]:
         trainer, state, _, _ = restore_run(args.run, config)
         index = seeds.index(args.run_seed) if args.run_seed is not None else 0
         params, model = policy_params(state, len(seeds), index)
-    except CheckpointError as e:
+    except (CheckpointError, ValueError) as e:
         raise SystemExit(str(e)) from None
     env = envs.make(args.scene, image_height=config.image_height, image_width=config.image_width,
                     noise=config.noise, goal_distance_scale=trainer.goal_distance_scale)

@@ -412,7 +412,7 @@ def test_collisions_experiment_reports_each_episode_end_pose_and_monitor(open_sc
     assert summary.startswith("open level0:") and "of 6" in summary
     with pytest.raises(SystemExit, match="--scene 'nowhere'"):
         collisions.main(["--run", learned["out"], "--scene", "nowhere"])
-    with pytest.raises(SystemExit, match="--epsilon 1.5: 0 <= epsilon <= 1"):
+    with pytest.raises(SystemExit, match="--epsilon=1.5 is invalid; allowed: 0 <= epsilon <= 1"):
         collisions.main(["--run", learned["out"], "--epsilon", "1.5"])
 
 
