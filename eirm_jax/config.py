@@ -235,7 +235,13 @@ class TrainConfig:
     lam: float = 0.2
     """lambda of eq. 25."""
     epsilon: float = 0.4
-    """Safety threshold epsilon_EIRM on the per-step expected risk."""
+    """Safety threshold epsilon_EIRM on the per-step expected risk: the shield's (eq. 25) and,
+    unless constraint_epsilon is set, the Lagrangian constraint's (eq. 26, 29)."""
+    constraint_epsilon: Optional[float] = None
+    """The Lagrangian constraint's threshold alone, E[EIRM] <= this (eq. 26; the dual step of
+    eq. 29), with the shield kept at epsilon; default epsilon (the paper: one threshold for
+    both). At the paper's 0.4 the constraint rarely binds (beta falls from beta_init over a
+    run): a lower value here makes it bind without the shield refusing more actions."""
     eta: float = 0.05
     """Confidence level: k_conf = Phi^-1(1 - eta / 2)."""
     alert_limit: Optional[float] = None
@@ -290,6 +296,11 @@ class TrainConfig:
     @property
     def constrained(self) -> bool:
         return self.method.constrained
+
+    @property
+    def dual_epsilon(self) -> float:
+        """The Lagrangian constraint's threshold: constraint_epsilon, else epsilon."""
+        return self.epsilon if self.constraint_epsilon is None else self.constraint_epsilon
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
@@ -417,6 +428,14 @@ def validate(c: TrainConfig) -> None:
         refuse("goal_distance_scale", c.goal_distance_scale, "a finite number > 0 (metres)")
     if not 0 <= c.epsilon <= 1:
         refuse("epsilon", c.epsilon, "0 <= epsilon <= 1")
+    if c.constraint_epsilon is not None:
+        if not 0 <= c.constraint_epsilon <= 1:
+            refuse("constraint_epsilon", c.constraint_epsilon,
+                   "0 <= value <= 1, or unset (epsilon)")
+        if not c.constrained:
+            refuse("constraint_epsilon", c.constraint_epsilon, "unset with --algo "
+                   f"{c.algo} (it has no constraint); set only with " + ", ".join(
+                       a.name for a in ALGORITHMS.values() if a.constrained))
     if c.beta_init < 0:
         refuse("beta_init", c.beta_init, ">= 0")
     if c.ensemble_size < 2:

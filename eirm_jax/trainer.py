@@ -609,8 +609,8 @@ class Trainer:
             m = jax.tree.map(jnp.mean, m)
             beta = ts.beta
             if c.constrained:
-                beta = im.dual_update(beta, losses.masked_mean(step_risk, valid), c.epsilon,
-                                      c.dual_lr)
+                beta = im.dual_update(beta, losses.masked_mean(step_risk, valid),
+                                      c.dual_epsilon, c.dual_lr)
             return ts.replace(beta=beta), m
 
         # jitted, so that `skip` (which needs the metrics' shapes) and `cond` share one trace

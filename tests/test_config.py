@@ -171,3 +171,22 @@ def test_range_inputs_join_z_as_sector_minima_and_bad_values_are_refused():
             validate(TrainConfig(range_inputs=bad))
         assert (f"--range-inputs={bad!r} is invalid; allowed: 0 or a divisor of the "
                 "rangefinder's 64 rays (1, 2, 4, 8, 16, 32, 64)") in str(e.value)
+
+
+def test_constraint_epsilon_sets_the_dual_bound_alone_and_bad_values_are_refused():
+    import pytest
+
+    from eirm_jax.config import ALGORITHMS, validate
+
+    paper = TrainConfig(algo="eirm")
+    assert paper.constraint_epsilon is None and paper.dual_epsilon == paper.epsilon == 0.4
+    tight = TrainConfig(algo="eirm", constraint_epsilon=0.05)
+    validate(tight)
+    assert tight.dual_epsilon == 0.05 and tight.epsilon == 0.4  # the shield keeps epsilon
+    assert TrainConfig(algo="eirm", epsilon=0.3).dual_epsilon == 0.3
+    with pytest.raises(ValueError, match=r"--constraint-epsilon=1\.5 is invalid.*0 <= value <= 1"):
+        validate(TrainConfig(algo="eirm", constraint_epsilon=1.5))
+    unconstrained = [a.name for a in ALGORITHMS.values() if not a.constrained]
+    assert "sac" in unconstrained
+    with pytest.raises(ValueError, match=r"--constraint-epsilon=0\.1 is invalid.*--algo sac"):
+        validate(TrainConfig(algo="sac", constraint_epsilon=0.1))
