@@ -60,7 +60,8 @@ def write_text_atomic(path: pathlib.Path, text: str) -> None:
 
 
 class Checkpointer:
-    def __init__(self, directory: os.PathLike, max_to_keep: int = 2):
+    def __init__(self, directory: os.PathLike, max_to_keep: Optional[int] = 2):
+        """`max_to_keep`: the newest checkpoints kept when one is saved (None: every one)."""
         self.directory = pathlib.Path(directory).absolute()
         self.manager = ocp.CheckpointManager(
             self.directory,

@@ -95,6 +95,10 @@ class TrainConfig:
     checkpoint_buffers: bool = True
     """Store the replay buffers in checkpoints (needed to resume; gigabytes at the paper's
     scale). False keeps parameters, optimiser and env states only: evaluable, not resumable."""
+    keep_checkpoints: int = 2
+    """How many of the newest checkpoints the run keeps on disk; 0 keeps every one (then
+    `python -m eirm_jax.evaluate --every-checkpoint` tests each: zero-shot results against
+    training steps). Each holds the replay buffers unless --no-checkpoint-buffers."""
     out: Optional[str] = None
     """Output directory; default runs/<scene>-<algo>-s<seed>."""
     resume: bool = False
@@ -390,7 +394,7 @@ def validate(c: TrainConfig) -> None:
         refuse("num_envs", c.num_envs, f"a multiple of {len(scenes)}, the number of scenes in "
                f"--scene={c.scene} (each scene gets an equal env group)")
     for f in ("eval_every", "eval_episodes", "warmup_steps", "model_updates_per_iteration", "seed",
-              "augment_pad"):
+              "augment_pad", "keep_checkpoints"):
         v = getattr(c, f)
         if v is None and f in ("warmup_steps", "augment_pad"):
             continue

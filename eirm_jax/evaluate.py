@@ -200,6 +200,11 @@ class EvalConfig:
     """A controller's seeds (its sampling and the episode keys); a run tests its own seeds."""
     checkpoint: Optional[int] = None
     """Checkpoint number (the chunk it was written after); default the latest."""
+    every_checkpoint: bool = False
+    """Test every checkpoint the run kept, oldest first, through one compiled evaluator a
+    scene; each row names its checkpoint and env step: zero-shot results against training
+    steps (train with --keep-checkpoints 0 to keep them all; with --episode-key every
+    checkpoint meets the same episodes)."""
     episode_key: Optional[int] = None
     """Draw seed s's test episodes from PRNGKey(EPISODE_KEY + s): another sample of the same
     agent. Default a run's own keys, 10,000 + env step (its final evaluation repeats), and
@@ -214,7 +219,8 @@ class EvalConfig:
     """Also write a video of a few test episodes to this .gif (or .mp4, with ffmpeg): the
     fisheye view, the map with the true and the received path, PL against AL."""
     video_episodes: int = 2
-    """Episodes in the video (first scene, first noise level, first seed)."""
+    """Episodes in the video (first scene, first noise level, first seed; with
+    --every-checkpoint, the newest checkpoint)."""
     video_stride: int = 1
     """Every how many decision steps a video frame is drawn (the last step always is)."""
 
@@ -317,6 +323,21 @@ def restore_run(run, config, checkpoint=None):
     return trainer, state, number, meta
 
 
+def run_checkpoints(run) -> list[int]:
+    """The numbers of the checkpoints in `run`/checkpoints, oldest first; no such directory
+    raises `CheckpointError`."""
+    from eirm_jax.checkpoint import CheckpointError, Checkpointer
+
+    ckpt_dir = pathlib.Path(run) / "checkpoints"
+    if not ckpt_dir.is_dir():
+        raise CheckpointError(f"--run={run!r}: no checkpoints/ directory")
+    checkpointer = Checkpointer(ckpt_dir)
+    try:
+        return sorted(checkpointer.manager.all_steps())
+    finally:
+        checkpointer.close()
+
+
 def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[dict]:
     """Restores the checkpoint and evaluates every (scene, noise, seed); returns the rows.
 
@@ -346,28 +367,36 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
         return _evaluate_controller(ec, noises, log, controller_config)
     if ec.run is None:
         refuse("run", None, "a training output directory, or --controller mpc_cbf")
+    if ec.every_checkpoint and ec.checkpoint is not None:
+        refuse("every_checkpoint", True, "not with --checkpoint (it tests every checkpoint "
+               "the run kept)")
     config = load_run_config(ec.run)
     scenes = (_names("scenes", ec.scenes, envs.registered()) if ec.scenes
               else list(config.scene_list))
     seeds = config.seed_list
-    trainer, state, number, meta = restore_run(ec.run, config, ec.checkpoint)
+    numbers = run_checkpoints(ec.run) if ec.every_checkpoint else [ec.checkpoint]
     run_dir = pathlib.Path(ec.run)
     ckpt_dir = run_dir / "checkpoints"
-    env_step = int(meta["step"])
-    log(f"{config.algo} from {ckpt_dir / str(number)} (env step {env_step:,}): "
-        f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")
-    base = episode_key_base(env_step, ec.episode_key)
-    rows = []
-    for scene in scenes:
-        evaluate = make_evaluator(trainer, ec.episodes, scene)[0]  # one compilation per scene
-        for noise in noises:
-            for row in evaluate_seeds(evaluate, state, seeds, env_step, noise, key_base=base,
-                                      scene=scene, algo=config.algo):
-                row["episode_key"] = base + row["seed"]
-                rows.append(row)
-                log(f"{scene:>8} {noise:>7} seed {row['seed']}: SR {row['success_rate']:.2f}  "
-                    f"CR {row['collision_rate']:.2f}  AV {row['average_velocity']:.2f} m/s  "
-                    f"MV {row['max_velocity']:.2f} m/s  reward {row['episode_reward']:.1f}")
+    rows, evaluators = [], {}
+    for number in numbers or [None]:  # (none kept: restore_run names what is allowed)
+        trainer, state, number, meta = restore_run(ec.run, config, number)
+        env_step = int(meta["step"])
+        log(f"{config.algo} from {ckpt_dir / str(number)} (env step {env_step:,}): "
+            f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")
+        base = episode_key_base(env_step, ec.episode_key)
+        for scene in scenes:
+            if scene not in evaluators:  # one compilation per scene, for every checkpoint
+                evaluators[scene] = make_evaluator(trainer, ec.episodes, scene)[0]
+            for noise in noises:
+                for row in evaluate_seeds(evaluators[scene], state, seeds, env_step, noise,
+                                          key_base=base, scene=scene, algo=config.algo,
+                                          checkpoint=number):
+                    row["episode_key"] = base + row["seed"]
+                    rows.append(row)
+                    log(f"{scene:>8} {noise:>7} seed {row['seed']}: SR "
+                        f"{row['success_rate']:.2f}  CR {row['collision_rate']:.2f}  AV "
+                        f"{row['average_velocity']:.2f} m/s  MV {row['max_velocity']:.2f} m/s  "
+                        f"reward {row['episode_reward']:.1f}")
     out = pathlib.Path(ec.out) if ec.out else run_dir / "test.jsonl"
     write_text_atomic(out, "".join(json.dumps(r) + "\n" for r in rows))
     log(f"results in {out}")

@@ -40,7 +40,7 @@ EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 # Fields that may differ between a run and its resumption.
 RESUMABLE = {"total_steps", "eval_every", "checkpoint_every", "resume", "eval_episodes", "out",
-             "tensorboard",
+             "tensorboard", "keep_checkpoints",
              "eval_noise", "checkpoint_buffers", "time_limit_s"}
 # State leaves a checkpoint leaves out with --checkpoint-buffers False.
 BUFFERS = (".real", ".virtual")
@@ -236,7 +236,7 @@ def run(config, log=print) -> dict:
             init, chunk = pool.map(lambda program: program.compile(), lowered)
         processes.wait_for_all("compiled")
     state = init(keys)
-    checkpointer = Checkpointer(ckpt_dir)
+    checkpointer = Checkpointer(ckpt_dir, max_to_keep=config.keep_checkpoints or None)
     processes.resume_hint = (f"the last complete checkpoint stays in {ckpt_dir}: start every "
                              "process again with --resume")
     steps_per_chunk = config.iterations_per_chunk * config.num_envs

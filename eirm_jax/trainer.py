@@ -707,7 +707,8 @@ def _in_mesh(fn, mesh):
 
 
 RUN_ONLY_FIELDS = frozenset({
-    "out", "resume", "checkpoint_every", "checkpoint_buffers", "tensorboard", "time_limit_s",
+    "out", "resume", "checkpoint_every", "checkpoint_buffers", "keep_checkpoints", "tensorboard",
+    "time_limit_s",
     "eval_every", "eval_episodes", "eval_noise", "peer_timeout_s", "startup_timeout_s"})
 """Config fields that change what a run does with its programs, never the programs themselves
 (total_steps too, unless a noise injection window is set in fractions of it)."""

@@ -190,3 +190,17 @@ def test_constraint_epsilon_sets_the_dual_bound_alone_and_bad_values_are_refused
     assert "sac" in unconstrained
     with pytest.raises(ValueError, match=r"--constraint-epsilon=0\.1 is invalid.*--algo sac"):
         validate(TrainConfig(algo="sac", constraint_epsilon=0.1))
+
+
+def test_keep_checkpoints_is_a_count_or_zero_for_all():
+    import pytest
+
+    from eirm_jax.config import validate
+    from eirm_jax.train import RESUMABLE
+    from eirm_jax.trainer import RUN_ONLY_FIELDS
+
+    assert TrainConfig().keep_checkpoints == 2
+    validate(TrainConfig(keep_checkpoints=0))  # every checkpoint
+    assert "keep_checkpoints" in RESUMABLE and "keep_checkpoints" in RUN_ONLY_FIELDS
+    with pytest.raises(ValueError, match=r"--keep-checkpoints=-1 is invalid.*an integer >= 0"):
+        validate(TrainConfig(keep_checkpoints=-1))

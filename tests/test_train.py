@@ -118,7 +118,9 @@ def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
     # a second run into the same directory without --resume is refused; nothing is lost
     assert main(_cli_args(total_steps=3 * CHUNK_STEPS, **common)) == 2
     assert (out / "checkpoints" / "2").is_dir()
-    assert main(_cli_args(total_steps=3 * CHUNK_STEPS, resume=True, **common)) == 0
+    # resumed keeping every checkpoint from here on (the first run kept its newest 2: 1 and 2)
+    assert main(_cli_args(total_steps=3 * CHUNK_STEPS, resume=True, keep_checkpoints=0,
+                          **common)) == 0
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     reference = learned["metrics"][:3]
     assert len(rows) == 3
@@ -130,6 +132,24 @@ def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
                 assert got[key] == ref[key], key
             else:
                 assert got[key] == pytest.approx(ref[key], rel=1e-5, abs=1e-6), key
+    assert sorted(int(p.name) for p in (out / "checkpoints").iterdir()) == [1, 2, 3]
+
+    # every kept checkpoint tested, oldest first, through the evaluator the learning run's
+    # final evaluation compiled (32 episodes): with --episode-key, the same episodes for each
+    from eirm_jax import evaluate
+
+    tested = tmp_path / "every.jsonl"
+    assert evaluate.main(["--run", str(out), "--every-checkpoint", "--noise", "normal",
+                          "--episodes", "32", "--episode-key", "5", "--out", str(tested)]) == 0
+    every = [json.loads(x) for x in tested.read_text().splitlines()]
+    assert [(r["checkpoint"], r["step"]) for r in every] == [
+        (n, n * CHUNK_STEPS) for n in (1, 2, 3)]
+    assert {r["episode_key"] for r in every} == {5}
+    one = tmp_path / "one.jsonl"
+    assert evaluate.main(["--run", str(out), "--checkpoint", "2", "--noise", "normal",
+                          "--episodes", "32", "--episode-key", "5", "--out", str(one)]) == 0
+    assert json.loads(one.read_text()) == every[1]  # the checkpoint's own rows, alone or not
+    assert evaluate.main(["--run", str(out), "--every-checkpoint", "--checkpoint", "2"]) == 2
 
 
 def test_state_has_no_weak_types(open_scene):
