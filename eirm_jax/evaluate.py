@@ -302,6 +302,17 @@ def restore_run(run, config, checkpoint=None):
     reads no replay buffer and compiles no training program (the template is the init's
     eval_shape). No checkpoints/ directory or an unknown number raises `CheckpointError` naming
     the allowed."""
+    restored = restore_checkpoints(run, config, [checkpoint])
+    try:
+        return next(restored)
+    finally:
+        restored.close()
+
+
+def restore_checkpoints(run, config, numbers=None):
+    """`restore_run` for each checkpoint of `numbers` in turn (None in it: the newest; `numbers`
+    None: every checkpoint the run kept, oldest first), as a generator: one checkpoint manager
+    and one template (the init's eval_shape) for all of them."""
     from eirm_jax.checkpoint import CheckpointError, Checkpointer
     from eirm_jax.trainer import programs
 
@@ -310,30 +321,19 @@ def restore_run(run, config, checkpoint=None):
         raise CheckpointError(f"--run={run!r}: no checkpoints/ directory")
     trainer, (init, _, keys, _) = programs(config, 1)  # the programs of a run just trained
     checkpointer = Checkpointer(ckpt_dir)
-    steps = sorted(checkpointer.manager.all_steps())
-    number = checkpoint if checkpoint is not None else (steps[-1] if steps else None)
-    if number is None or number not in steps:
-        checkpointer.close()
-        raise CheckpointError(f"--checkpoint={number!r} is invalid; allowed: "
-                              f"{', '.join(map(str, steps)) or 'none (no checkpoint written)'}")
     try:
-        state, meta = checkpointer.restore(number, jax.eval_shape(init, keys), only=POLICY_LEAVES)
-    finally:
-        checkpointer.close()
-    return trainer, state, number, meta
-
-
-def run_checkpoints(run) -> list[int]:
-    """The numbers of the checkpoints in `run`/checkpoints, oldest first; no such directory
-    raises `CheckpointError`."""
-    from eirm_jax.checkpoint import CheckpointError, Checkpointer
-
-    ckpt_dir = pathlib.Path(run) / "checkpoints"
-    if not ckpt_dir.is_dir():
-        raise CheckpointError(f"--run={run!r}: no checkpoints/ directory")
-    checkpointer = Checkpointer(ckpt_dir)
-    try:
-        return sorted(checkpointer.manager.all_steps())
+        steps = sorted(checkpointer.manager.all_steps())
+        template = None
+        for checkpoint in (steps or [None]) if numbers is None else numbers:
+            number = checkpoint if checkpoint is not None else (steps[-1] if steps else None)
+            if number is None or number not in steps:
+                raise CheckpointError(
+                    f"--checkpoint={number!r} is invalid; allowed: "
+                    f"{', '.join(map(str, steps)) or 'none (no checkpoint written)'}")
+            if template is None:
+                template = jax.eval_shape(init, keys)
+            state, meta = checkpointer.restore(number, template, only=POLICY_LEAVES)
+            yield trainer, state, number, meta
     finally:
         checkpointer.close()
 
@@ -374,12 +374,11 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
     scenes = (_names("scenes", ec.scenes, envs.registered()) if ec.scenes
               else list(config.scene_list))
     seeds = config.seed_list
-    numbers = run_checkpoints(ec.run) if ec.every_checkpoint else [ec.checkpoint]
     run_dir = pathlib.Path(ec.run)
     ckpt_dir = run_dir / "checkpoints"
     rows, evaluators = [], {}
-    for number in numbers or [None]:  # (none kept: restore_run names what is allowed)
-        trainer, state, number, meta = restore_run(ec.run, config, number)
+    for trainer, state, number, meta in restore_checkpoints(
+            ec.run, config, None if ec.every_checkpoint else [ec.checkpoint]):
         env_step = int(meta["step"])
         log(f"{config.algo} from {ckpt_dir / str(number)} (env step {env_step:,}): "
             f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")
