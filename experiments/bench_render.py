@@ -135,6 +135,7 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
             return jnp.where(dist >= 0, dist, 0.0)
         methods["mjx.ray"] = ray_frame
     if only is not None:
+        only = _runnable(only, mjx_ray, n)
         missing = [m for m in only if m not in methods]
         if missing:
             raise SystemExit(f"method {missing[0]!r} is not available here (available: "
@@ -160,6 +161,17 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
                                              hlo_dir=_hlo_dir(profile_dir, only))
     _ratios(rows)
     return rows
+
+
+def _runnable(only, mjx_ray: bool, n: int) -> tuple:
+    """The methods of `only` that run at `n` envs: mjx.ray is skipped above
+    --mjx-ray-max-envs (said, not an error), as `_isolated` skips it, so a sweep of
+    `--methods camera,camera_fused,mjx.ray` over 1,024 and 4,096 envs times all three at 1,024
+    and the two cameras at 4,096 (session 30's scenes sweep lost its 4,096 rows to the error)."""
+    if mjx_ray or "mjx.ray" not in only:
+        return tuple(only)
+    print(f"mjx.ray skipped at {n} envs (above --mjx-ray-max-envs)", flush=True)
+    return tuple(m for m in only if m != "mjx.ray")
 
 
 def _hlo_dir(profile_dir, method):

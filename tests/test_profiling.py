@@ -102,6 +102,19 @@ def test_bench_render_methods_flag_keeps_the_order_and_refuses_unknown_names():
     assert set(_methods(",".join(METHODS), None)) == set(METHODS)
 
 
+def test_bench_render_skips_mjx_ray_above_its_env_limit_and_keeps_the_others(capsys):
+    """Above --mjx-ray-max-envs, `--methods camera,camera_fused,mjx.ray` times the two cameras
+    (mjx.ray skipped, and said), not a SystemExit that loses the sweep's larger env counts."""
+    from experiments.bench_render import _runnable
+
+    three = ("camera", "camera_fused", "mjx.ray")
+    assert _runnable(three, True, 1024) == three
+    assert capsys.readouterr().out == ""
+    assert _runnable(three, False, 4096) == ("camera", "camera_fused")
+    assert "mjx.ray skipped at 4096 envs" in capsys.readouterr().out
+    assert _runnable(("camera_fused",), False, 4096) == ("camera_fused",)
+
+
 def test_the_benchmarks_comma_list_flags_parse_and_refuse_in_one_line(capsys):
     """bench_train --seed-conv and bench_act --conv-impl read comma lists through
     eirm_jax.errors.names_type: a good list comes back in order; a bad or empty one exits
