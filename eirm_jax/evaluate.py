@@ -205,6 +205,11 @@ class EvalConfig:
     scene; each row names its checkpoint and env step: zero-shot results against training
     steps (train with --keep-checkpoints 0 to keep them all; with --episode-key every
     checkpoint meets the same episodes)."""
+    average_checkpoints: Optional[int] = None
+    """Test the uniform average of the agent's parameters (encoder, actor, critics) over the
+    newest N kept checkpoints (tail averaging, as in stochastic weight averaging), with the
+    newest checkpoint's world model; its episodes are the newest checkpoint's own, so a row
+    pairs with that checkpoint's. Rows name the checkpoints averaged. 1: the newest alone."""
     episode_key: Optional[int] = None
     """Draw seed s's test episodes from PRNGKey(EPISODE_KEY + s): another sample of the same
     agent. Default a run's own keys, 10,000 + env step (its final evaluation repeats), and
@@ -316,9 +321,7 @@ def restore_checkpoints(run, config, numbers=None):
     from eirm_jax.checkpoint import CheckpointError, Checkpointer
     from eirm_jax.trainer import programs
 
-    ckpt_dir = pathlib.Path(run) / "checkpoints"
-    if not ckpt_dir.is_dir():
-        raise CheckpointError(f"--run={run!r}: no checkpoints/ directory")
+    ckpt_dir = _checkpoint_dir(run)
     trainer, (init, _, keys, _) = programs(config, 1)  # the programs of a run just trained
     checkpointer = Checkpointer(ckpt_dir)
     try:
@@ -336,6 +339,52 @@ def restore_checkpoints(run, config, numbers=None):
             yield trainer, state, number, meta
     finally:
         checkpointer.close()
+
+
+def _checkpoint_dir(run) -> pathlib.Path:
+    from eirm_jax.checkpoint import CheckpointError
+
+    ckpt_dir = pathlib.Path(run) / "checkpoints"
+    if not ckpt_dir.is_dir():
+        raise CheckpointError(f"--run={run!r}: no checkpoints/ directory")
+    return ckpt_dir
+
+
+def kept_checkpoints(run) -> list[int]:
+    """The numbers of the checkpoints `run` kept, oldest first; no checkpoints/ directory
+    raises `CheckpointError`."""
+    from eirm_jax.checkpoint import Checkpointer
+
+    checkpointer = Checkpointer(_checkpoint_dir(run))
+    try:
+        return sorted(checkpointer.manager.all_steps())
+    finally:
+        checkpointer.close()
+
+
+def average_params(trees):
+    """The leafwise mean of parameter pytrees of one structure, in float32, each leaf cast back
+    to its dtype."""
+    n = len(trees)
+    return jax.tree.map(
+        lambda *xs: (sum(jnp.asarray(x, jnp.float32) for x in xs) / n).astype(xs[0].dtype),
+        *trees)
+
+
+def _averaged(ec: EvalConfig, config):
+    """[(trainer, state, newest number, its meta)] with the state's agent parameters the mean
+    over the newest `ec.average_checkpoints` checkpoints, and the numbers averaged."""
+    from eirm_jax.config import refuse
+
+    n = ec.average_checkpoints
+    kept = kept_checkpoints(ec.run)
+    if not isinstance(n, int) or not 1 <= n <= len(kept):
+        refuse("average_checkpoints", n, f"an integer from 1 to {len(kept)}, the checkpoints "
+               f"the run kept ({', '.join(map(str, kept)) or 'none'})")
+    tail = list(restore_checkpoints(ec.run, config, kept[-n:]))
+    trainer, state, number, meta = tail[-1]
+    state = state.replace(params=average_params([s.params for _, s, _, _ in tail]))
+    return [(trainer, state, number, meta)], [num for _, _, num, _ in tail]
 
 
 def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[dict]:
@@ -370,17 +419,27 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
     if ec.every_checkpoint and ec.checkpoint is not None:
         refuse("every_checkpoint", True, "not with --checkpoint (it tests every checkpoint "
                "the run kept)")
+    if ec.average_checkpoints is not None and (ec.every_checkpoint
+                                               or ec.checkpoint is not None):
+        refuse("average_checkpoints", ec.average_checkpoints, "not with --checkpoint or "
+               "--every-checkpoint (it averages the newest checkpoints the run kept)")
     config = load_run_config(ec.run)
     scenes = (_names("scenes", ec.scenes, envs.registered()) if ec.scenes
               else list(config.scene_list))
     seeds = config.seed_list
     run_dir = pathlib.Path(ec.run)
     ckpt_dir = run_dir / "checkpoints"
-    rows, evaluators = [], {}
-    for trainer, state, number, meta in restore_checkpoints(
-            ec.run, config, None if ec.every_checkpoint else [ec.checkpoint]):
+    rows, evaluators, averaged = [], {}, None
+    if ec.average_checkpoints is not None:
+        restored, averaged = _averaged(ec, config)
+    else:
+        restored = restore_checkpoints(ec.run, config,
+                                       None if ec.every_checkpoint else [ec.checkpoint])
+    for trainer, state, number, meta in restored:
         env_step = int(meta["step"])
-        log(f"{config.algo} from {ckpt_dir / str(number)} (env step {env_step:,}): "
+        what = (f"the mean of checkpoints {', '.join(map(str, averaged))} in {ckpt_dir}"
+                if averaged else str(ckpt_dir / str(number)))
+        log(f"{config.algo} from {what} (env step {env_step:,}): "
             f"{ec.episodes} episodes x {len(seeds)} seed(s) per scene and noise level")
         base = episode_key_base(env_step, ec.episode_key)
         for scene in scenes:
@@ -391,6 +450,8 @@ def run_evaluation(ec: EvalConfig, log=print, controller_config=None) -> list[di
                                           key_base=base, scene=scene, algo=config.algo,
                                           checkpoint=number):
                     row["episode_key"] = base + row["seed"]
+                    if averaged:
+                        row["averaged_checkpoints"] = averaged
                     rows.append(row)
                     log(f"{scene:>8} {noise:>7} seed {row['seed']}: SR "
                         f"{row['success_rate']:.2f}  CR {row['collision_rate']:.2f}  AV "

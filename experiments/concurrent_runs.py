@@ -73,6 +73,9 @@ def main(argv=None) -> int:
     ap.add_argument("--maze-episodes", type=int, default=20)
     ap.add_argument("--maze-scenes", default="maze",
                     help="the held-out scenes of the zero-shot test, comma-separated")
+    ap.add_argument("--maze-flags", default="",
+                    help="more flags of the maze tests' `eirm_jax.evaluate`, e.g. "
+                         "\"--every-checkpoint --noise level0\" (every kept checkpoint tested)")
     ap.add_argument("--pack", default=None,
                     help="where the tarball goes (default OUT.tar.gz); with --out outside the "
                          "folder that comes home, only the pack and --video files travel")
@@ -103,7 +106,7 @@ def main(argv=None) -> int:
     if args.maze_episodes:
         tests = {name: [sys.executable, "-m", "eirm_jax.evaluate", "--run", str(out / name),
                         "--scenes", args.maze_scenes, "--episodes", str(args.maze_episodes),
-                        "--out", str(out / name / "maze.jsonl")]
+                        "--out", str(out / name / "maze.jsonl"), *shlex.split(args.maze_flags)]
                  for name, code in codes.items() if code == 0}
         launch(tests, out, target, env, args.maze_deadline_s or args.deadline_s + 30, "_maze")
         pack(out, target)
@@ -121,7 +124,7 @@ def main(argv=None) -> int:
         launch(videos, out, target, env, args.video_deadline_s
                or (args.maze_deadline_s or args.deadline_s + 30) + 60, "_video")
         pack(out, target)
-    print(f"\n{'run':>10} {'scene':>8} {'noise':>7} {'seed':>4}  SR    CR    AV    MV")
+    print(f"\n{'run':>10} {'scene':>8} {'noise':>7} {'seed':>4} {'step':>8}  SR    CR    AV    MV")
     for name in jobs:
         for fname in ("eval.jsonl", "maze.jsonl"):
             f = out / name / fname
@@ -131,7 +134,8 @@ def main(argv=None) -> int:
             if fname == "eval.jsonl" and rows:
                 rows = [r for r in rows if r["step"] == rows[-1]["step"]]
             for r in rows:
-                print(f"{name:>10} {r.get('scene', '-'):>8} {r['noise']:>7} {r['seed']:>4}  "
+                print(f"{name:>10} {r.get('scene', '-'):>8} {r['noise']:>7} {r['seed']:>4} "
+                      f"{r.get('step', '-'):>8}  "
                       f"{r['success_rate']:.2f}  {r['collision_rate']:.2f}  "
                       f"{r['average_velocity']:.2f}  {r['max_velocity']:.2f}")
     print(f"exit codes: {codes}; {time.time() - T0:.0f} s")

@@ -5,6 +5,7 @@
 #
 #     bash experiments/gpu_calls.sh canteen      # issue 9: canteen, eirm, 3 seeds, + a GIF
 #     bash experiments/gpu_calls.sh multiscene   # issue 11: office+canteen, then maze zero-shot
+#     bash experiments/gpu_calls.sh multiscene_ckpts  # issue 11: the maze recipe, 2 seeds, every checkpoint
 #     bash experiments/gpu_calls.sh corridors    # issue 11: eirm on corridors (experiments/) + canteen, mazes
 #     bash experiments/gpu_calls.sh mbpo         # issue 9: mbpo, 3 seeds, two real/virtual mixes
 #     bash experiments/gpu_calls.sh camera       # issue 12: the camera, each method isolated
@@ -186,6 +187,24 @@ multiscene)
               --maze-episodes 20 --maze-scenes maze,maze_forward
               --video-scene ${VIDEO_SCENE:-maze_forward}" \
     "--scene ${TRAIN_SCENES:-office,canteen} --eval-episodes 50 --time-limit-s $T ${TRAIN_FLAGS:-}"
+  ;;
+multiscene_ckpts)
+  # issue 11 item 6, about 9 minutes: session 27's maze recipe (office_walls + canteen, the
+  # rangefinder ring) at the paper's scale with SEEDS (default 0,1) vmapped for TRAIN_S
+  # (default 300) s, a checkpoint kept every CKPT_EVERY chunks (default 10: 32,000 steps a
+  # seed), then maze_forward and maze tested zero-shot at level 0 at every checkpoint
+  # (MAZE_EPISODES, default 20, a seed), since one agent's maze score swings between its
+  # checkpoints (session 29); the run packed into runs.tar.gz, its checkpoints left out
+  T=${TRAIN_S:-300}
+  python experiments/concurrent_runs.py --out /tmp/w/runs --pack "$OUT/runs.tar.gz" \
+    --deadline-s $((T + 110)) --maze-deadline-s $((T + 240)) \
+    --maze-episodes ${MAZE_EPISODES:-20} --maze-scenes maze_forward,maze \
+    --maze-flags "--every-checkpoint --noise level0" \
+    --common "--scene office_walls,canteen --range-inputs 16 --eval-episodes 20
+              --eval-noise level0 --time-limit-s $T --seeds ${SEEDS:-0,1} --no-checkpoint-buffers
+              --checkpoint-every ${CKPT_EVERY:-10} --keep-checkpoints 0
+              --total-steps ${TOTAL:-200000}" \
+    --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
   ;;
 corridors)
   # issue 11's maze question at the paper's scale: eirm trained on the corridor hall of

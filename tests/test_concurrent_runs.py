@@ -58,6 +58,10 @@ def test_the_stages_command_lines(tmp_path, monkeypatch):
     calls.clear()
     cr.main(["--out", str(tmp_path / "runs"), "--deadline-s", "100", "--video",
              str(tmp_path / "gif"), "--video-scene", "maze_forward", "--common", "--scene office",
-             "--job", "eirm::--algo eirm"])
+             "--maze-flags", "--every-checkpoint --noise level0", "--job", "eirm::--algo eirm"])
     v = calls[-1][1]["eirm"]
     assert calls[-1][0] == "_video" and v[v.index("--scenes") + 1] == "maze_forward"
+    # --maze-flags reach the maze tests alone (every kept checkpoint tested, at level 0)
+    assert calls[-2][0] == "_maze"
+    assert calls[-2][1]["eirm"][-3:] == ["--every-checkpoint", "--noise", "level0"]
+    assert "--every-checkpoint" not in v and "--every-checkpoint" not in calls[-3][1]["eirm"]

@@ -103,7 +103,7 @@ def test_metrics_and_dual_variable(learned):
     # (sac logs no PL: tests/test_multiscene.py)
 
 
-def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
+def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path, capsys):
     from eirm_jax.train import TIMING_KEYS, main
 
     out = tmp_path / "run"
@@ -118,12 +118,13 @@ def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
     # a second run into the same directory without --resume is refused; nothing is lost
     assert main(_cli_args(total_steps=3 * CHUNK_STEPS, **common)) == 2
     assert (out / "checkpoints" / "2").is_dir()
-    # resumed keeping every checkpoint from here on (the first run kept its newest 2: 1 and 2)
-    assert main(_cli_args(total_steps=3 * CHUNK_STEPS, resume=True, keep_checkpoints=0,
+    # resumed keeping every checkpoint from here on (the first run kept its newest 2: 1 and 2),
+    # into chunk 5, the first with updates (warm-up: 4 chunks)
+    assert main(_cli_args(total_steps=5 * CHUNK_STEPS, resume=True, keep_checkpoints=0,
                           **common)) == 0
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    reference = learned["metrics"][:3]
-    assert len(rows) == 3
+    reference = learned["metrics"][:5]
+    assert len(rows) == 5
     for got, ref in zip(rows, reference):
         for key in ref:
             if key in TIMING_KEYS:
@@ -132,7 +133,7 @@ def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
                 assert got[key] == ref[key], key
             else:
                 assert got[key] == pytest.approx(ref[key], rel=1e-5, abs=1e-6), key
-    assert sorted(int(p.name) for p in (out / "checkpoints").iterdir()) == [1, 2, 3]
+    assert sorted(int(p.name) for p in (out / "checkpoints").iterdir()) == [1, 2, 3, 4, 5]
 
     # every kept checkpoint tested, oldest first, through the evaluator the learning run's
     # final evaluation compiled (32 episodes): with --episode-key, the same episodes for each
@@ -143,13 +144,41 @@ def test_cli_outputs_and_resume_matches(open_scene, learned, tmp_path):
                           "--episodes", "32", "--episode-key", "5", "--out", str(tested)]) == 0
     every = [json.loads(x) for x in tested.read_text().splitlines()]
     assert [(r["checkpoint"], r["step"]) for r in every] == [
-        (n, n * CHUNK_STEPS) for n in (1, 2, 3)]
+        (n, n * CHUNK_STEPS) for n in (1, 2, 3, 4, 5)]
     assert {r["episode_key"] for r in every} == {5}
     one = tmp_path / "one.jsonl"
     assert evaluate.main(["--run", str(out), "--checkpoint", "2", "--noise", "normal",
                           "--episodes", "32", "--episode-key", "5", "--out", str(one)]) == 0
     assert json.loads(one.read_text()) == every[1]  # the checkpoint's own rows, alone or not
     assert evaluate.main(["--run", str(out), "--every-checkpoint", "--checkpoint", "2"]) == 2
+
+    # the agent's parameters averaged over the newest 2 checkpoints, on checkpoint 5's episodes
+    # (the newest alone, for 1); refused beyond the kept checkpoints and beside a checkpoint flag
+    flags = ["--run", str(out), "--noise", "normal", "--episodes", "32", "--episode-key", "5"]
+    for n, name in ((2, "avg2.jsonl"), (1, "avg1.jsonl")):
+        assert evaluate.main(flags + ["--average-checkpoints", str(n), "--out",
+                                      str(tmp_path / name)]) == 0
+    (two,) = [json.loads(x) for x in (tmp_path / "avg2.jsonl").read_text().splitlines()]
+    assert (two["averaged_checkpoints"], two["checkpoint"], two["step"]) == (
+        [4, 5], 5, 5 * CHUNK_STEPS)
+    (alone,) = [json.loads(x) for x in (tmp_path / "avg1.jsonl").read_text().splitlines()]
+    assert alone.pop("averaged_checkpoints") == [5] and alone == every[4]
+    config = evaluate.load_run_config(str(out))
+    [(_, mean, _, _)], _ = evaluate._averaged(
+        evaluate.EvalConfig(run=str(out), average_checkpoints=2), config)
+    states = [s for _, s, _, _ in evaluate.restore_checkpoints(str(out), config, [4, 5])]
+    for got, a, b in zip(*(jax.tree.leaves(t) for t in (mean.params, states[0].params,
+                                                         states[1].params))):
+        np.testing.assert_allclose(np.asarray(got), (np.asarray(a) + np.asarray(b)) / 2,
+                                   rtol=1e-6, atol=1e-7)
+    assert any(not np.array_equal(a, b) for a, b in zip(
+        jax.tree.leaves(states[0].params), jax.tree.leaves(states[1].params)))  # 4 != 5
+    for bad in (["--average-checkpoints", "6"], ["--average-checkpoints", "0"],
+                ["--average-checkpoints", "2", "--every-checkpoint"],
+                ["--average-checkpoints", "2", "--checkpoint", "3"]):
+        assert evaluate.main(["--run", str(out)] + bad) == 2, bad
+    assert "--average-checkpoints=6 is invalid; allowed: an integer from 1 to 5" in \
+        capsys.readouterr().err
 
 
 def test_state_has_no_weak_types(open_scene):
