@@ -164,8 +164,8 @@ def bench(scene: str, n: int, height: int, width: int, steps: int, repeats: int,
 
 
 def _runnable(only, mjx_ray: bool, n: int) -> tuple:
-    """The methods of `only` that run at `n` envs: mjx.ray is skipped above
-    --mjx-ray-max-envs (said, not an error), as `_isolated` skips it, so a sweep of
+    """The methods of `only` that run at `n` envs, in and out of `_isolated`'s child
+    processes: mjx.ray is skipped above --mjx-ray-max-envs (said, not an error), so a sweep of
     `--methods camera,camera_fused,mjx.ray` over 1,024 and 4,096 envs times all three at 1,024
     and the two cameras at 4,096 (session 30's scenes sweep lost its 4,096 rows to the error)."""
     if mjx_ray or "mjx.ray" not in only:
@@ -193,9 +193,7 @@ def _isolated(args, scene, size, n, limit_s) -> list[dict]:
 
     h, w = (int(v) for v in size.split("x"))
     rows = []
-    for method in args.methods or METHODS:
-        if method == "mjx.ray" and n > args.mjx_ray_max_envs:
-            continue
+    for method in _runnable(args.methods or METHODS, n <= args.mjx_ray_max_envs, n):
         if method.startswith(("camera_culled", "culled_caster")) and h * w < _min_culled_rays():
             continue
         cmd = [sys.executable, os.path.abspath(__file__), "--scenes", scene, "--sizes", size,
