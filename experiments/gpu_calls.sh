@@ -195,6 +195,9 @@ multiscene_ckpts)
   # seed), then maze_forward and maze tested zero-shot at level 0 at every checkpoint
   # (MAZE_EPISODES, default 20, a seed), since one agent's maze score swings between its
   # checkpoints (session 29); the run packed into runs.tar.gz, its checkpoints left out
+  # a warm machine keeps the last call's run, which the train command refuses to overwrite
+  # (session 31): it is scratch, returned in that call's $OUT
+  rm -rf /tmp/w/runs
   T=${TRAIN_S:-300}
   python experiments/concurrent_runs.py --out /tmp/w/runs --pack "$OUT/runs.tar.gz" \
     --deadline-s $((T + 110)) --maze-deadline-s $((T + 240)) \
@@ -427,7 +430,7 @@ camera_sweep)
     echo "== bench_render 1024, vmap(mjx.ray) over the same rays and geoms"; timeout 50 python \
       experiments/bench_render.py --scenes office --num-envs 1024 --sizes 128x160 \
       --mjx-ray-max-envs 1024 --only mjx.ray --json "$OUT/bench_render_mjx_ray.json"
-    echo "== bench_env 256,1024,4096,8192, fused"; timeout 120 python \
+    echo "== bench_env 256,1024,4096,8192, fused"; timeout 180 python \
       experiments/bench_env.py --scene office --num-envs 256,1024,4096,8192 \
       --steps 20 --cameras fused --json "$OUT/bench_env_scaling.json"
     env_rows 90
@@ -442,7 +445,8 @@ scenes_sweep)
   # vmap(mjx.ray) (mjx.ray at 1,024 envs only) at SCENE_ENVS envs (default 1,024 and 4,096) and
   # SCENE_SIZES (default 128 x 160), side by side with the ratios (the office's full grid of
   # envs and sizes is `camera_sweep`; SCENE_ENVS=1024,4096,8192 SCENE_SIZES=128x160,64x80
-  # SCENE_S=80 gives it on every scene in about 8 minutes); the rows of every scene merged into
+  # SCENE_S=90 gives it on every scene in about 9 minutes: 80 s cut the canteen's and
+  # office_walls' 8,192-env 64 x 80 rows, session 31); the rows of every scene merged into
   # $OUT/bench_render_scenes.json after each; the fusion autotuner off (as for `fused`)
   {
     export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
