@@ -19,6 +19,7 @@
 #     bash experiments/gpu_calls.sh camera_sweep   # issue 12: camera and env step against envs
 #     bash experiments/gpu_calls.sh scenes_sweep   # issue 12: the three cameras on every scene
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
+#     bash experiments/gpu_calls.sh close12      # issue 12: the learner profiled, the rows session 31 missed
 #     bash experiments/gpu_calls.sh scaling      # issue 12: env steps/s and frames/s against envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
 #     bash experiments/gpu_calls.sh fused        # issue 12: the fused Pallas camera, tested, timed
@@ -35,6 +36,17 @@ export PYTHONUNBUFFERED=1
 { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log -1 --format=%H 2>/dev/null
   python3 -c "import jax; print(jax.__version__, jax.devices())"; date -u; } > "$OUT/gpu.txt" 2>&1
 
+# `timeout` that says so in the log when its box runs out (a silent cut lost session 31's
+# 8,192-env env-step row): $1 the box (s), then the command; its exit status is kept
+boxed() {
+  timeout "$@"
+  local rc=$?
+  if [ $rc -eq 124 ] || [ $rc -eq 137 ]; then
+    echo "== the ${1}-s box ran out (exit $rc): ${*:2:2} ..." >&2
+  fi
+  return $rc
+}
+
 # eirm, 3 seeds (SEEDS), 100k env steps (TOTAL), under concurrent_runs: $1 its deadline flags,
 # $2 the training flags
 train_eirm() {
@@ -48,7 +60,7 @@ train_eirm() {
 # $OUT/bench_render.json after each
 render_row() {
   mkdir -p /tmp/fr
-  echo "== bench_render 4096 $1"; timeout ${2:-60} python experiments/bench_render.py --scenes office \
+  echo "== bench_render 4096 $1"; boxed ${2:-60} python experiments/bench_render.py --scenes office \
     --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only $1 --json "/tmp/fr/$1.json"
   merge_rows /tmp/fr "$OUT/bench_render.json"
 }
@@ -58,7 +70,7 @@ render_row() {
 # into $OUT/bench_env_4096.json, timed out at $1 s; the fusion autotuner off (the rangefinder)
 env_rows() {
   echo "== bench_env 4096, fused (the fusion autotuner off for the rangefinder)"
-  XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout "$1" python \
+  XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false boxed "$1" python \
     experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
     --cameras fused,fused_xla_noise,reference --json "$OUT/bench_env_4096.json"
 }
@@ -69,7 +81,7 @@ env_rows() {
 train_rows() {
   local box=$1 script=$2 batch=$3 seeds=$4 json=$5; shift 5
   [[ $json = /* ]] || json=$OUT/$json  # a name under $OUT, or a path
-  timeout "$box" python "$script" --algos eirm --num-envs 64 --iterations 2 --chunks 2 \
+  boxed "$box" python "$script" --algos eirm --num-envs 64 --iterations 2 --chunks 2 \
     --batch-size "$batch" --seeds "$seeds" --encoder-dtype bfloat16 --json "$json" "$@"
 }
 
@@ -81,11 +93,11 @@ merge_rows() {
 # the deployed step at batch 1, without and with XLA's command buffers (CUDA graphs) for every
 # op; $1 each run's time box (s)
 act_benches() {
-  echo "== bench_act"; timeout "$1" python experiments/bench_act.py --algos eirm \
+  echo "== bench_act"; boxed "$1" python experiments/bench_act.py --algos eirm \
     --encoder-dtype float32 --json "$OUT/bench_act.json"
   echo "== bench_act, XLA command buffers (CUDA graphs) for every op"
   XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL --xla_gpu_graph_min_graph_size=1" \
-    timeout "$1" python experiments/bench_act.py --algos eirm --encoder-dtype float32 \
+    boxed "$1" python experiments/bench_act.py --algos eirm --encoder-dtype float32 \
     --json "$OUT/bench_act_graphs.json"
 }
 
@@ -98,7 +110,7 @@ short_rows() {
   render_row camera 40
   unset XLA_FLAGS
   env_rows 80
-  echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
+  echo "== bench_act"; boxed 45 python experiments/bench_act.py --algos eirm \
     --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
 }
 
@@ -112,7 +124,7 @@ reproduce() {
   ( while sleep 45; do tar --exclude=checkpoints -czf "$OUT/repro.tgz.part" -C /tmp/w repro \
       2>/dev/null && mv "$OUT/repro.tgz.part" "$OUT/repro.tar.gz"; done ) &
   local packer=$!
-  date -u; timeout "${REPRO_TIMEOUT_S:-520}" python -m experiments.reproduce \
+  date -u; boxed "${REPRO_TIMEOUT_S:-520}" python -m experiments.reproduce \
     --scene office --seeds 0,1,2 --algos "$1" --jobs "$2" --total-steps "${REPRO_STEPS:-24000}" \
     --buffer-size "${REPRO_STEPS:-24000}" --time-limit-s "${REPRO_TRAIN_S:-380}" \
     --no-checkpoint-buffers --out /tmp/w/repro
@@ -149,7 +161,7 @@ repro)
     REPRO_TIMEOUT_S=${REPRO_TIMEOUT_S:-500} reproduce "${REPRO_ALGOS:-sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm}" \
     "${REPRO_JOBS:-6}" > "$OUT/log.txt" 2>&1
   # (session 7: 60 s did not finish two episodes at stride 2; one at stride 4 draws a quarter)
-  timeout 75 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
+  boxed 75 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
     --noise level0 --episodes 8 --video "$OUT/eirm_office.gif" --video-episodes 1 \
     --video-stride 4 >> "$OUT/log.txt" 2>&1
   ;;
@@ -159,7 +171,7 @@ repro_a)
 repro_b)
   # eirm and smbpo, then the report over all six, and a GIF of the reproduction's eirm agent
   reproduce sac,sac_lag,mbpo,smbpo,mpc_cbf,eirm 2 > "$OUT/log.txt" 2>&1
-  timeout 90 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
+  boxed 90 python -m eirm_jax.evaluate --run /tmp/w/repro/runs/office_eirm --scenes office \
     --noise level0 --episodes 8 --video "$OUT/eirm_office.gif" --video-episodes 2 \
     --video-stride 2 >> "$OUT/log.txt" 2>&1
   ;;
@@ -191,14 +203,14 @@ multiscene)
 multiscene_ckpts)
   # issue 11 item 6, about 9 minutes: session 27's maze recipe (office_walls + canteen, the
   # rangefinder ring) at the paper's scale with SEEDS (default 0,1) vmapped for TRAIN_S
-  # (default 300) s, a checkpoint kept every CKPT_EVERY chunks (default 10: 32,000 steps a
+  # (default 270) s, a checkpoint kept every CKPT_EVERY chunks (default 10: 32,000 steps a
   # seed), then maze_forward and maze tested zero-shot at level 0 at every checkpoint
   # (MAZE_EPISODES, default 20, a seed), since one agent's maze score swings between its
   # checkpoints (session 29); the run packed into runs.tar.gz, its checkpoints left out
   # a warm machine keeps the last call's run, which the train command refuses to overwrite
   # (session 31): it is scratch, returned in that call's $OUT
   rm -rf /tmp/w/runs
-  T=${TRAIN_S:-300}
+  T=${TRAIN_S:-270}
   python experiments/concurrent_runs.py --out /tmp/w/runs --pack "$OUT/runs.tar.gz" \
     --deadline-s $((T + 110)) --maze-deadline-s $((T + 240)) \
     --maze-episodes ${MAZE_EPISODES:-20} --maze-scenes maze_forward,maze \
@@ -208,6 +220,15 @@ multiscene_ckpts)
               --checkpoint-every ${CKPT_EVERY:-10} --keep-checkpoints 0
               --total-steps ${TOTAL:-200000}" \
     --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
+  seeds=${SEEDS:-0,1}
+  for s in ${seeds//,/ }; do
+    echo "== collisions.py, maze_forward, seed $s" >> "$OUT/log.txt"
+    boxed 75 python experiments/collisions.py --run /tmp/w/runs/eirm --scene maze_forward \
+      --episodes 20 --run-seed $s > /tmp/w/runs/eirm/collisions_maze_forward_seed$s.jsonl \
+      2>> "$OUT/log.txt"
+    python -c "import sys; sys.path[:0] = ['experiments', '.']; import concurrent_runs, pathlib
+concurrent_runs.pack(pathlib.Path('/tmp/w/runs'), pathlib.Path('$OUT/runs.tar.gz'))"
+  done
   ;;
 corridors)
   # issue 11's maze question at the paper's scale: eirm trained on the corridor hall of
@@ -216,16 +237,16 @@ corridors)
   # packed into runs.tar.gz (checkpoints left out) after each stage
   T=${TRAIN_S:-300}
   {
-    timeout $((T + 120)) python experiments/corridors.py train -- --scene corridors,canteen \
+    boxed $((T + 120)) python experiments/corridors.py train -- --scene corridors,canteen \
       --algo eirm --seeds 0 --total-steps ${TOTAL:-200000} --time-limit-s $T --eval-episodes 50 \
       --no-checkpoint-buffers --checkpoint-every 100000 --out /tmp/w/runs/eirm
     echo "train exited with $? at $(date -u)"
     tar --exclude=checkpoints -czf "$OUT/runs.tar.gz" -C /tmp/w runs
-    timeout 150 python experiments/corridors.py evaluate -- --run /tmp/w/runs/eirm \
+    boxed 150 python experiments/corridors.py evaluate -- --run /tmp/w/runs/eirm \
       --scenes maze_forward,maze,office --episodes 20 --out /tmp/w/runs/eirm/zero_shot.jsonl
     echo "evaluate exited with $? at $(date -u)"
     # where it collides in maze_forward (session 19: every CPU agent at one wall end)
-    timeout 90 python -c "import sys; sys.path[:0] = ['experiments', '.']; import corridors
+    boxed 90 python -c "import sys; sys.path[:0] = ['experiments', '.']; import corridors
 corridors.register(); import collisions
 collisions.main(['--run', '/tmp/w/runs/eirm', '--scene', 'maze_forward', '--episodes', '20'])" \
       > /tmp/w/runs/eirm/collisions_maze_forward.jsonl
@@ -249,17 +270,17 @@ camera)
   # does; the brute-force caster's distances alone stall in XLA's GPU autotuner (session 6), so
   # its row is taken with autotuning off
   {
-    echo "== bench_render 1024, 4096"; timeout 330 python experiments/bench_render.py \
+    echo "== bench_render 1024, 4096"; boxed 330 python experiments/bench_render.py \
       --scenes office --num-envs 1024,4096 --sizes 128x160 --isolate-s 45 --mjx-ray-max-envs 1024 \
       --profile /tmp/prof --json "$OUT/bench_render.json"
     # the fusion autotuner alone (native against Triton emitters; tue-bmd/zea#599 reports the
     # same catastrophic compile for large reductions), then all autotuning
     echo "== the reference caster, --xla_gpu_experimental_enable_fusion_autotuner=false"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 60 python \
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false boxed 60 python \
       experiments/bench_render.py --scenes office --num-envs 4096 --sizes 128x160 \
       --mjx-ray-max-envs 0 --only caster --json "$OUT/bench_render_caster.json"
     echo "== the reference caster, --xla_gpu_autotune_level=0"
-    XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 60 python experiments/bench_render.py \
+    XLA_FLAGS=--xla_gpu_autotune_level=0 boxed 60 python experiments/bench_render.py \
       --scenes office --num-envs 4096 --sizes 128x160 --mjx-ray-max-envs 0 --only caster \
       --json "$OUT/bench_render_caster_noautotune.json"
   } > "$OUT/log.txt" 2>&1
@@ -268,11 +289,11 @@ camera_env)
   # a short call after `repro` on the same warm machine: the cameras at 4,096 envs, every frame
   # written out, profiled; then the env step at 4,096 envs
   {
-    echo "== bench_render 4096"; timeout 200 python experiments/bench_render.py \
+    echo "== bench_render 4096"; boxed 200 python experiments/bench_render.py \
       --scenes office --num-envs 4096 --sizes 128x160 --isolate-s 38 --mjx-ray-max-envs 0 \
       --profile /tmp/prof --json "$OUT/bench_render.json"
     echo "== bench_env 4096, the fusion autotuner off (its rangefinder casts distances alone)"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false boxed 120 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
       --json "$OUT/bench_env_4096.json"
   } > "$OUT/log.txt" 2>&1
@@ -280,16 +301,16 @@ camera_env)
 bench)
   # each stage has its own time box, so one slow stage cannot take the others' results with it
   {
-    echo "== bench_env"; timeout 120 python experiments/bench_env.py --scene office --num-envs 1024 \
+    echo "== bench_env"; boxed 120 python experiments/bench_env.py --scene office --num-envs 1024 \
       --steps 20 --cameras auto,reference --json "$OUT/bench_env.json"
     echo "== bench_env 4096, the fusion autotuner off (its rangefinder casts distances alone)"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 120 python \
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false boxed 120 python \
       experiments/bench_env.py --scene office --num-envs 4096 --steps 20 \
       --json "$OUT/bench_env_4096.json"
     echo "== bench_train (with one profiled chunk per configuration)"
     # bfloat16, the GPU preset's encoder (sessions 5-6 timed float32 at batch 256, one seed:
     # 35.8-36.6k gradient samples/s), after the random-offset fix
-    timeout 400 python experiments/bench_train.py --algos eirm --num-envs 256 --iterations 4 \
+    boxed 400 python experiments/bench_train.py --algos eirm --num-envs 256 --iterations 4 \
       --chunks 2 --batch-size 256,1024 --seeds 1,3 --encoder-dtype bfloat16 --profile /tmp/prof \
       --json "$OUT/bench_train.json"
   } > "$OUT/log.txt" 2>&1
@@ -303,11 +324,11 @@ fused)
     render_row camera_fused 100  # first: it shows at once whether Triton compiles the kernel
     echo "== tests/test_fused_camera.py on the GPU (compiled)"
     # (JAX_PLATFORMS=cuda: tests/conftest.py otherwise pins the CPU, as session 9 found)
-    JAX_PLATFORMS=cuda timeout 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py \
+    JAX_PLATFORMS=cuda boxed 150 python -m pytest -o addopts="" -q -x tests/test_fused_camera.py \
       -k "not lowers"
     render_row camera
     env_rows 120
-    echo "== bench_act"; timeout 75 python experiments/bench_act.py --algos eirm \
+    echo "== bench_act"; boxed 75 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32,bfloat16 --profile /tmp/actprof --json "$OUT/bench_act.json"
     for m in camera_fused_b128 camera_fused_b512 camera_fused_brute; do render_row $m; done
   } > "$OUT/log.txt" 2>&1
@@ -322,10 +343,10 @@ fused_rows)
     render_row camera_fused 90
     render_row camera 60
     env_rows 150
-    echo "== bench_noise"; timeout 40 python experiments/bench_noise.py --num-envs 1024,4096 \
+    echo "== bench_noise"; boxed 40 python experiments/bench_noise.py --num-envs 1024,4096 \
       --sizes 128x160 --json "$OUT/bench_noise.json"
     echo "== the fused camera's uint8 frames and env observations on the GPU (compiled)"
-    JAX_PLATFORMS=cuda timeout 100 python -m pytest -o addopts="" -q -x \
+    JAX_PLATFORMS=cuda boxed 100 python -m pytest -o addopts="" -q -x \
       tests/test_fused_camera.py -k "block_sizes or env_observations"
   } > "$OUT/log.txt" 2>&1
   ;;
@@ -336,11 +357,11 @@ scaling)
   # ENV_S shorten it (e.g. ENVS=1024,4096,8192 SIZES=128x160 for a call of about 4 minutes)
   {
     export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
-    echo "== bench_render ${ENVS:-1024,4096,8192}, fused"; timeout ${RENDER_S:-200} python \
+    echo "== bench_render ${ENVS:-1024,4096,8192}, fused"; boxed ${RENDER_S:-200} python \
       experiments/bench_render.py --scenes office --num-envs "${ENVS:-1024,4096,8192}" \
       --sizes "${SIZES:-128x160,64x80}" --mjx-ray-max-envs 0 --only camera_fused \
       --json "$OUT/bench_render_scaling.json"
-    echo "== bench_env ${ENVS:-256,1024,4096,8192}, fused"; timeout ${ENV_S:-240} python \
+    echo "== bench_env ${ENVS:-256,1024,4096,8192}, fused"; boxed ${ENV_S:-240} python \
       experiments/bench_env.py --scene office --num-envs "${ENVS:-256,1024,4096,8192}" \
       --steps 20 --cameras fused --json "$OUT/bench_env_scaling.json"
   } > "$OUT/log.txt" 2>&1
@@ -354,7 +375,7 @@ learner_sweep)
   # source lines in log.txt), and the deployed step, profiled. `camera_sweep` has the rest.
   {
     echo "== bench_render 4096,8192, fused"
-    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false timeout 70 python \
+    XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false boxed 70 python \
       experiments/bench_render.py --scenes office --num-envs 4096,8192 --sizes 128x160 \
       --mjx-ray-max-envs 0 --only camera_fused --json "$OUT/bench_render_fused.json"
     XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false render_row camera 45
@@ -363,7 +384,7 @@ learner_sweep)
     train_rows 200 experiments/bench_train.py 32,1024 1,3 bench_train_sweep.json
     echo "== bench_train, batch 256, one seed, profiled"
     train_rows 90 experiments/bench_train.py 256 1 bench_train_profile.json --profile /tmp/prof
-    echo "== bench_act"; timeout 50 python experiments/bench_act.py --algos eirm \
+    echo "== bench_act"; boxed 50 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32 --profile /tmp/actprof --json "$OUT/bench_act.json"
   } > "$OUT/log.txt" 2>&1
   ;;
@@ -422,20 +443,20 @@ camera_sweep)
   # compiled by Triton; the fusion autotuner off (as for `fused`)
   {
     export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
-    echo "== bench_render 1024,4096,8192 x 128x160,64x80, fused"; timeout 130 python \
+    echo "== bench_render 1024,4096,8192 x 128x160,64x80, fused"; boxed 130 python \
       experiments/bench_render.py --scenes office --num-envs 1024,4096,8192 \
       --sizes 128x160,64x80 --mjx-ray-max-envs 0 --only camera_fused \
       --json "$OUT/bench_render_scaling.json"
     render_row camera 50
-    echo "== bench_render 1024, vmap(mjx.ray) over the same rays and geoms"; timeout 50 python \
+    echo "== bench_render 1024, vmap(mjx.ray) over the same rays and geoms"; boxed 50 python \
       experiments/bench_render.py --scenes office --num-envs 1024 --sizes 128x160 \
       --mjx-ray-max-envs 1024 --only mjx.ray --json "$OUT/bench_render_mjx_ray.json"
-    echo "== bench_env 256,1024,4096,8192, fused"; timeout 180 python \
+    echo "== bench_env 256,1024,4096,8192, fused"; boxed 180 python \
       experiments/bench_env.py --scene office --num-envs 256,1024,4096,8192 \
       --steps 20 --cameras fused --json "$OUT/bench_env_scaling.json"
     env_rows 90
     echo "== the fused camera's uint8 frames and env observations on the GPU (compiled)"
-    JAX_PLATFORMS=cuda timeout 80 python -m pytest -o addopts="" -q -x \
+    JAX_PLATFORMS=cuda boxed 80 python -m pytest -o addopts="" -q -x \
       tests/test_fused_camera.py -k "block_sizes or env_observations"
   } > "$OUT/log.txt" 2>&1
   ;;
@@ -452,10 +473,40 @@ scenes_sweep)
     export XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false
     mkdir -p /tmp/sc
     for scene in office canteen maze maze_forward office_walls office_partitioned; do
-      echo "== bench_render $scene"; timeout ${SCENE_S:-50} python experiments/bench_render.py \
+      echo "== bench_render $scene"; boxed ${SCENE_S:-50} python experiments/bench_render.py \
         --scenes $scene --num-envs ${SCENE_ENVS:-1024,4096} --sizes ${SCENE_SIZES:-128x160} \
         --mjx-ray-max-envs 1024 --methods camera,camera_fused,mjx.ray --json "/tmp/sc/$scene.json"
       merge_rows /tmp/sc "$OUT/bench_render_scenes.json"
+    done
+  } > "$OUT/log.txt" 2>&1
+  ;;
+close12)
+  # issue 12's last rows, about 7 minutes: the learner at its best rate (batch 1,024, one seed,
+  # bfloat16) and at Table III's batch 32 with 1 and 3 seeds, each with one chunk profiled (its
+  # top device ops in the row and the log: what explains the 250k and 1.5x misses with today's
+  # code; the newest learner profile was session 5's, float32, before the fused critics); the
+  # fused env step at 8,192 envs and the canteen's and office_walls' 64 x 80 camera at 8,192
+  # envs (session 31's boxes ran out before them)
+  {
+    export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
+    mkdir -p /tmp/bt
+    echo "== bench_train, batch 1024, 1 seed, profiled"; train_rows 150 experiments/bench_train.py \
+      1024 1 /tmp/bt/b1024_s1.json --profile /tmp/prof_b1024
+    merge_rows /tmp/bt "$OUT/bench_train_profiled.json"
+    for seeds in 1 3; do
+      echo "== bench_train, batch 32, $seeds seed(s), profiled"; train_rows 100 \
+        experiments/bench_train.py 32 $seeds /tmp/bt/b32_s$seeds.json --profile /tmp/prof_b32_$seeds
+      merge_rows /tmp/bt "$OUT/bench_train_profiled.json"
+    done
+    echo "== bench_env 8192, fused"; XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false \
+      boxed 70 python experiments/bench_env.py --scene office --num-envs 8192 --steps 20 \
+      --cameras fused --json "$OUT/bench_env_8192.json"
+    mkdir -p /tmp/sc
+    for scene in canteen office_walls; do
+      echo "== bench_render $scene 8192 64x80"; XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false \
+        boxed 45 python experiments/bench_render.py --scenes $scene --num-envs 8192 --sizes 64x80 \
+        --mjx-ray-max-envs 0 --methods camera,camera_fused --json "/tmp/sc/$scene.json"
+      merge_rows /tmp/sc "$OUT/bench_render_8192_64x80.json"
     done
   } > "$OUT/log.txt" 2>&1
   ;;
@@ -478,7 +529,7 @@ learner)
       bench_train_s3.json
     echo "== bench_train, batch 256, flat optimiser"; train_rows 80 experiments/bench_train.py \
       256 1 bench_train_flat.json --flat-optimizer
-    echo "== bench_act"; timeout 45 python experiments/bench_act.py --algos eirm \
+    echo "== bench_act"; boxed 45 python experiments/bench_act.py --algos eirm \
       --encoder-dtype float32 --json "$OUT/bench_act.json"
     echo "== bench_train, batch 1024"; train_rows 90 experiments/bench_train.py 1024 1 \
       bench_train_b1024.json
@@ -487,14 +538,14 @@ learner)
 quick)
   # the camera and the deployed step only, for a call of about 3 minutes
   {
-    echo "== bench_render"; timeout 130 python experiments/bench_render.py --scenes office \
+    echo "== bench_render"; boxed 130 python experiments/bench_render.py --scenes office \
       --num-envs 1024 --sizes 128x160 --mjx-ray-max-envs 0 --isolate-s 30 \
       --json "$OUT/bench_render.json"
     act_benches 45
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 learner_sweep|seeds_sweep|short12|h100_rows|h100_min|camera_sweep|scenes_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
+  echo "usage: $0 close12|learner_sweep|seeds_sweep|short12|h100_rows|h100_min|camera_sweep|scenes_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"
