@@ -7,8 +7,11 @@ mean and bounded log-variance of the next-state delta, a safety-cost logit (eq. 
 failure-termination (collision) logit, MBPO's learned termination function.
 
 - Inputs and deltas are normalised by running statistics of the real buffer (`Normalizer`).
-- The log-variance is soft-clamped between learned bounds (PETS, Chua et al. 2018), with the
-  usual small penalty that keeps the bounds tight.
+- The log-variance is soft-clamped between fixed bounds (normalised units). PETS's learned
+  bounds (Chua et al. 2018) are an option, `learn_log_var_bounds`, off by default: under Adam
+  their tightening penalty moves each bound by about the learning rate a step whatever its
+  weight, so over a long stretch of one noise regime the two bounds meet, then cross, and the
+  variance is one constant under every input and context (session 31, NOTES.md).
 - Loss (eq. 17): Gaussian negative log-likelihood of the target delta plus the cost term's
   binary cross-entropy; each member sees its own bootstrap mini-batch (`bootstrap_indices`).
 - Synthetic transitions (eq. 18): a random member per sample, k-step rollouts under a given
@@ -57,11 +60,14 @@ class WorldModelConfig:
     batch_size: int = 64
     """Mini-batch per member and update."""
     min_log_var: float = -10.0
-    """Initial lower log-variance bound (normalised units)."""
+    """Lower log-variance bound (normalised units); the initial value when learned."""
     max_log_var: float = 0.5
-    """Initial upper log-variance bound (normalised units)."""
+    """Upper log-variance bound (normalised units); the initial value when learned."""
+    learn_log_var_bounds: bool = False
+    """Learn the bounds with PETS's penalty on (max - min). Off: they stay at min_log_var and
+    max_log_var (see the module doc for why that is the default)."""
     log_var_bound_weight: float = 0.01
-    """Penalty on (max - min) bounds, keeps them tight (PETS)."""
+    """Weight of the penalty on (max - min) when the bounds are learned (PETS)."""
     cost_weight: float = 1.0
     """Weight of the safety-cost cross-entropy next to the NLL."""
     position_indices: tuple[int, ...] = (2, 3)
@@ -125,13 +131,14 @@ class Normalizer:
 
 
 class _Member(nn.Module):
-    """One diagonal-Gaussian MLP with a cost head and learned log-variance bounds."""
+    """One diagonal-Gaussian MLP with a cost head and soft log-variance bounds."""
 
     out_size: int
     hidden_sizes: tuple[int, ...]
     min_log_var: float
     max_log_var: float
     latent_out: int = 0  # > 0: a deterministic head for the next visual latent's change
+    learn_bounds: bool = False  # the bounds are parameters either way (one checkpoint layout)
 
     @nn.compact
     def __call__(self, x):
@@ -146,9 +153,20 @@ class _Member(nn.Module):
                         (self.out_size,))
         lo = self.param("min_log_var", nn.initializers.constant(self.min_log_var),
                         (self.out_size,))
+        if not self.learn_bounds:
+            hi, lo = jax.lax.stop_gradient(hi), jax.lax.stop_gradient(lo)
         log_var = hi - jax.nn.softplus(hi - raw)
         log_var = lo + jax.nn.softplus(log_var - lo)
         return mean, log_var, logits, dz
+
+
+_BOUNDS = ("min_log_var", "max_log_var")
+
+
+def _decay_mask(networks):
+    """True for every member parameter but the log-variance bounds."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: getattr(path[-1], "key", None) not in _BOUNDS, networks)
 
 
 @struct.dataclass
@@ -221,11 +239,15 @@ class EnsembleWorldModel:
     def _net(self) -> _Member:
         c = self.config
         return _Member(self.state_size, tuple(c.hidden_sizes), c.min_log_var, c.max_log_var,
-                       latent_out=self.latent_size if self.predict_latent else 0)
+                       latent_out=self.latent_size if self.predict_latent else 0,
+                       learn_bounds=c.learn_log_var_bounds)
 
     @property
     def optimizer(self) -> optax.GradientTransformation:
-        return optax.adamw(self.config.learning_rate, weight_decay=self.config.weight_decay)
+        c = self.config
+        # fixed bounds get no gradient (stop_gradient in _Member) and no weight decay either
+        mask = None if c.learn_log_var_bounds else _decay_mask
+        return optax.adamw(c.learning_rate, weight_decay=c.weight_decay, mask=mask)
 
     # ------------------------------------------------------------------ construction
     def init(self, rng: jax.Array) -> WorldModelParams:
@@ -302,8 +324,9 @@ class EnsembleWorldModel:
         labels = jnp.stack([batch.cost, batch.termination], -1)
         bce = jnp.sum(w * optax.sigmoid_binary_cross_entropy(logit, labels).sum(-1), axis=1)
         p = networks["params"]
-        bounds = c.log_var_bound_weight * (jnp.sum(p["max_log_var"], -1)
-                                           - jnp.sum(p["min_log_var"], -1))
+        bounds = (c.log_var_bound_weight * (jnp.sum(p["max_log_var"], -1)
+                                            - jnp.sum(p["min_log_var"], -1))
+                  if c.learn_log_var_bounds else jnp.zeros(nll.shape))
         total = jnp.sum(nll + c.cost_weight * bce + bounds)
         mse = jnp.sum(w * jnp.mean((y - mean_n) ** 2, -1), axis=1)
         metrics = {"model/nll": jnp.mean(nll), "model/cost_bce": jnp.mean(bce),

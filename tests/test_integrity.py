@@ -359,3 +359,63 @@ def test_shield_choice_rule():
         im.shield(e, v, 1.5)
     with pytest.raises(ValueError, match="same shape"):
         im.shield(e, v[:, :3], 0.3)
+
+
+
+def test_learned_variance_follows_the_declared_context_after_a_regime_shift():
+    """The training noise schedule in miniature: a long stretch of low-noise data (context 0.1,
+    noise std 0.05), then a mixture with high-noise data (context 1.0, std 0.5). The fitted
+    variance must still follow the context: about 0.05^2 under the low context and 0.5^2 under
+    the high one. (Session 31: with learned log-variance bounds, Adam walked the two bounds onto
+    each other during the low-noise stretch, whatever the bound penalty's weight, after which
+    the variance was one constant under every context, and the monitor's PL stayed above AL
+    under Normal noise for the rest of a run.)"""
+    from eirm_jax.world_model import WorldModelBatch
+
+    model = EnsembleWorldModel(S, L, A, WorldModelConfig(hidden_sizes=(64, 64), batch_size=128,
+                                                         learning_rate=LR_SHIFT,
+                                                         position_indices=(0, 1)),
+                               context_size=1)
+    rng = np.random.default_rng(11)
+    n = 4000
+
+    def regime(std, ctx):  # the toy map plus N(0, std^2), its context
+        s = rng.uniform(-1, 1, (n, S)).astype(np.float32)
+        a = rng.uniform(-1, 1, (n, A)).astype(np.float32)
+        f = np.stack([0.5 * np.sin(2 * s[:, 0]) + 0.3 * a[:, 0], 0.4 * np.cos(2 * s[:, 1])], -1)
+        return (s, a, (f + rng.normal(scale=std, size=f.shape)).astype(np.float32),
+                np.full((n, 1), ctx, np.float32))
+
+    @jax.jit
+    def fit(ts, s, a, d, ctx, key):
+        z = jnp.zeros((s.shape[0], L))
+
+        def body(ts, k):
+            idx = model.bootstrap_indices(k, s.shape[0])
+            ones = jnp.ones(idx.shape)
+            return model.train_step(ts, WorldModelBatch(
+                state=s[idx], latent=z[idx], action=a[idx], delta=d[idx], cost=0 * ones,
+                termination=0 * ones, mask=ones, context=ctx[idx]))[0], None
+        return jax.lax.scan(body, ts, jax.random.split(key, STEPS_SHIFT))[0]
+
+    z = np.zeros((n, L), np.float32)
+    low, high = regime(0.05, 0.1), regime(0.5, 1.0)
+    ts = model.init_train_state(jax.random.PRNGKey(3))
+    ts = ts.replace(params=model.update_normalizers(ts.params, low[0], z, low[1], low[2]))
+    ts = fit(ts, *low, jax.random.PRNGKey(4))
+    # then the replay holds both regimes; its normaliser merges the new rows, as training does
+    ts = ts.replace(params=model.update_normalizers(ts.params, high[0], z, high[1], high[2]))
+    ts = fit(ts, *(np.concatenate(pair) for pair in zip(low, high)), jax.random.PRNGKey(5))
+    for (s, a, _, ctx), std in ((low, 0.05), (high, 0.5)):
+        var = np.asarray(model.predict(ts.params, s, z, a, ctx).variance).mean()
+        assert 0.5 * std ** 2 < var < 2.0 * std ** 2, (std, var)
+    # the bounds are fixed: neither the gradient nor the weight decay moved them
+    bounds = ts.params.networks["params"]
+    np.testing.assert_array_equal(bounds["min_log_var"], -10.0)
+    np.testing.assert_array_equal(bounds["max_log_var"], 0.5)
+
+
+# 10x the default learning rate compresses a run's long low-noise stretch (tens of thousands of
+# model updates at 1e-3) into 4,000 updates; with `learn_log_var_bounds=True` this test fails
+# (the low context's variance comes out at the mixture's, 0.13 against 0.0025)
+LR_SHIFT, STEPS_SHIFT = 1e-2, 4000
