@@ -192,6 +192,10 @@ class TrainConfig:
     regimes in the replay (NOTES.md item 18)."""
     model_target: str = "noisy"
     """World-model target: "noisy" next state (default) or "true" next state (eq. 17 as printed)."""
+    model_learn_log_var_bounds: bool = False
+    """Learn the world model's log-variance bounds with PETS's penalty, as every run before
+    session 31 did (a config.json without this field reads as True). Off: the bounds are fixed;
+    learned ones met and crossed over long runs and froze PL above AL (NOTES.md)."""
     model_latent: bool = False
     """Experimental (NOTES.md item 13): the world model also predicts the next visual latent, and
     a synthetic transition bootstraps from the latent predicted for its own action instead of
@@ -325,6 +329,9 @@ class TrainConfig:
         # unrolled (the same function either way)
         raw.setdefault("seed_conv", "unrolled")
         raw.setdefault("conv_impl", "conv")
+        # and learned their world model's log-variance bounds (before session 31): a resumed
+        # run goes on as it began
+        raw.setdefault("model_learn_log_var_bounds", True)
         for f in dataclasses.fields(cls):
             if isinstance(raw.get(f.name), list):
                 raw[f.name] = tuple(raw[f.name])

@@ -203,14 +203,22 @@ def run(config, log=print) -> dict:
     if config.resume:
         if not cfg_path.is_file():
             raise CheckpointError(f"--resume: {cfg_path} does not exist; nothing to resume")
-        stored = load_config_json(cfg_path)
+        from eirm_jax.config import TrainConfig
+
+        try:  # read as `TrainConfig.from_dict` reads it: a field the file predates takes the
+            # value that run had (e.g. model_learn_log_var_bounds: True before session 31)
+            stored = json.loads(TrainConfig.from_dict(load_config_json(cfg_path)).to_json())
+        except (TypeError, ValueError) as e:
+            raise CheckpointError(f"--resume: {cfg_path} is not a training config: {e}") from None
         mine = json.loads(config.to_json())
         diff = sorted(k for k in set(stored) | set(mine)
                       if k not in RESUMABLE and stored.get(k) != mine.get(k))
         if diff:
             raise CheckpointError(
-                f"--resume: this run's config differs from {cfg_path} in {diff}; pass the same "
-                "flags as the original run")
+                f"--resume: this run's config differs from {cfg_path} in "
+                + ", ".join(f"{k} (stored {stored.get(k)!r}, given {mine.get(k)!r})"
+                            for k in diff)
+                + "; pass the same flags as the original run")
     elif ckpt_dir.exists() and any(ckpt_dir.iterdir()):
         raise CheckpointError(f"{out} already holds checkpoints; pass --resume to continue it or "
                               "choose another --out")

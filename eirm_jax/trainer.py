@@ -152,7 +152,8 @@ class Trainer:
                 WorldModelConfig(ensemble_size=c.ensemble_size, hidden_sizes=c.model_hidden,
                                  learning_rate=c.model_lr, batch_size=c.model_batch_size,
                                  position_indices=envs.nav_env.POSITION_INDICES,
-                                 target=c.model_target),
+                                 target=c.model_target,
+                                 learn_log_var_bounds=c.model_learn_log_var_bounds),
                 context_size=CONTEXT_SIZE if c.model_noise_context else 0,
                 predict_latent=self.predict_latent)
         self.regimes = self.base_env.regimes  # regime index -> declared noise model

@@ -204,3 +204,46 @@ def test_keep_checkpoints_is_a_count_or_zero_for_all():
     assert "keep_checkpoints" in RESUMABLE and "keep_checkpoints" in RUN_ONLY_FIELDS
     with pytest.raises(ValueError, match=r"--keep-checkpoints=-1 is invalid.*an integer >= 0"):
         validate(TrainConfig(keep_checkpoints=-1))
+
+
+def test_log_var_bounds_are_fixed_by_default_and_learned_in_configs_written_before():
+    """Since session 31 the world model's log-variance bounds are fixed (NOTES.md); a
+    config.json written before the field existed trained them, and reads back so, so that
+    `--resume` of such a run goes on as it began."""
+    import dataclasses
+
+    from eirm_jax.config import resolve
+    from eirm_jax.trainer import Trainer
+
+    assert TrainConfig().model_learn_log_var_bounds is False
+    assert TrainConfig.from_dict({"scene": "office"}).model_learn_log_var_bounds is True
+    new = dataclasses.asdict(TrainConfig())
+    assert TrainConfig.from_dict(new).model_learn_log_var_bounds is False
+    for learn in (False, True):
+        cfg, _ = resolve(TrainConfig(algo="eirm", model_learn_log_var_bounds=learn), "cpu")
+        assert Trainer(cfg).model.config.learn_log_var_bounds is learn
+
+
+def test_resume_of_a_run_that_predates_a_field_names_it_with_both_values(tmp_path):
+    """A config.json written before `model_learn_log_var_bounds` existed reads as the learned
+    bounds that run had, so resuming it without the flag is refused in one line naming the
+    field, the stored value and the given one; nothing is trained or written."""
+    import dataclasses
+    import json
+
+    import pytest
+
+    from eirm_jax.checkpoint import CheckpointError
+    from eirm_jax.config import resolve
+    from eirm_jax.train import run
+
+    cfg, _ = resolve(TrainConfig(algo="eirm", out=str(tmp_path)), "cpu")
+    old = json.loads(cfg.to_json())
+    del old["model_learn_log_var_bounds"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    before = sorted(p.name for p in tmp_path.iterdir())
+    resumed = dataclasses.replace(cfg, resume=True)  # today's default: fixed bounds
+    with pytest.raises(CheckpointError, match=r"model_learn_log_var_bounds \(stored True, "
+                                              r"given False\)"):
+        run(resumed, log=lambda m: None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
