@@ -183,10 +183,9 @@ def run(config, log=print) -> dict:
     processes = distributed.connect(config)  # before anything asks JAX for a device
     import jax
 
-    from eirm_jax.checkpoint import (CheckpointError, Checkpointer, load_config_json,
-                                     write_text_atomic)
+    from eirm_jax.checkpoint import CheckpointError, Checkpointer, write_text_atomic
     from eirm_jax.config import resolve
-    from eirm_jax.evaluate import evaluate_seeds, make_evaluator
+    from eirm_jax.evaluate import evaluate_seeds, load_run_config, make_evaluator
     from eirm_jax.trainer import programs
 
     primary = processes.primary
@@ -203,13 +202,9 @@ def run(config, log=print) -> dict:
     if config.resume:
         if not cfg_path.is_file():
             raise CheckpointError(f"--resume: {cfg_path} does not exist; nothing to resume")
-        from eirm_jax.config import TrainConfig
-
-        try:  # read as `TrainConfig.from_dict` reads it: a field the file predates takes the
-            # value that run had (e.g. model_learn_log_var_bounds: True before session 31)
-            stored = json.loads(TrainConfig.from_dict(load_config_json(cfg_path)).to_json())
-        except (TypeError, ValueError) as e:
-            raise CheckpointError(f"--resume: {cfg_path} is not a training config: {e}") from None
+        # read as a test reads a stored run: a field the file predates takes the value that run
+        # had (e.g. model_learn_log_var_bounds: True before session 31)
+        stored = json.loads(load_run_config(out).to_json())
         mine = json.loads(config.to_json())
         diff = sorted(k for k in set(stored) | set(mine)
                       if k not in RESUMABLE and stored.get(k) != mine.get(k))

@@ -35,6 +35,11 @@ OUT=${OUT:?set OUT}
 export PYTHONUNBUFFERED=1
 { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log -1 --format=%H 2>/dev/null
   python3 -c "import jax; print(jax.__version__, jax.devices())"; date -u; } > "$OUT/gpu.txt" 2>&1
+# A warm machine keeps the last call's scratch: its run directories (which the train command
+# refuses to overwrite, session 31) and the row files that merge_rows merges whole into this
+# call's JSON. Every call starts without them (what a call keeps comes back in its $OUT, and
+# repro_b takes part 1 from the carried .repro/); the compilation cache stays.
+rm -rf /tmp/w /tmp/fr /tmp/bt /tmp/sc
 
 # `timeout` that says so in the log when its box runs out (a silent cut lost session 31's
 # 8,192-env env-step row): $1 the box (s), then the command; its exit status is kept
@@ -207,20 +212,17 @@ multiscene_ckpts)
   # seed), then maze_forward and maze tested zero-shot at level 0 at every checkpoint
   # (MAZE_EPISODES, default 20, a seed), since one agent's maze score swings between its
   # checkpoints (session 29); the run packed into runs.tar.gz, its checkpoints left out
-  # a warm machine keeps the last call's run, which the train command refuses to overwrite
-  # (session 31): it is scratch, returned in that call's $OUT
-  rm -rf /tmp/w/runs
   T=${TRAIN_S:-270}
+  seeds=${SEEDS:-0,1}
   python experiments/concurrent_runs.py --out /tmp/w/runs --pack "$OUT/runs.tar.gz" \
     --deadline-s $((T + 110)) --maze-deadline-s $((T + 240)) \
     --maze-episodes ${MAZE_EPISODES:-20} --maze-scenes maze_forward,maze \
     --maze-flags "--every-checkpoint --noise level0" \
     --common "--scene office_walls,canteen --range-inputs 16 --eval-episodes 20
-              --eval-noise level0 --time-limit-s $T --seeds ${SEEDS:-0,1} --no-checkpoint-buffers
+              --eval-noise level0 --time-limit-s $T --seeds $seeds --no-checkpoint-buffers
               --checkpoint-every ${CKPT_EVERY:-10} --keep-checkpoints 0
               --total-steps ${TOTAL:-200000}" \
     --job "eirm::--algo eirm" > "$OUT/log.txt" 2>&1
-  seeds=${SEEDS:-0,1}
   for s in ${seeds//,/ }; do
     echo "== collisions.py, maze_forward, seed $s" >> "$OUT/log.txt"
     boxed 75 python experiments/collisions.py --run /tmp/w/runs/eirm --scene maze_forward \

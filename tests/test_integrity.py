@@ -121,12 +121,12 @@ S, L, A = 2, 1, 1
 NOISE_STD = 0.1
 
 
-def _toy_data(rng, n):
-    """Next state = state + f(state, action) + N(0, 0.1^2), on x, y in [-1, 1]."""
+def _toy_data(rng, n, noise_std=NOISE_STD):
+    """Next state = state + f(state, action) + N(0, noise_std^2), on x, y in [-1, 1]."""
     s = rng.uniform(-1, 1, (n, S)).astype(np.float32)
     a = rng.uniform(-1, 1, (n, A)).astype(np.float32)
     f = np.stack([0.5 * np.sin(2 * s[:, 0]) + 0.3 * a[:, 0], 0.4 * np.cos(2 * s[:, 1])], -1)
-    delta = f + rng.normal(scale=NOISE_STD, size=(n, S))
+    delta = f + rng.normal(scale=noise_std, size=(n, S))
     cost = (s[:, 0] > 0.5).astype(np.float32)
     return s, a, delta.astype(np.float32), cost
 
@@ -380,11 +380,8 @@ def test_learned_variance_follows_the_declared_context_after_a_regime_shift():
     n = 4000
 
     def regime(std, ctx):  # the toy map plus N(0, std^2), its context
-        s = rng.uniform(-1, 1, (n, S)).astype(np.float32)
-        a = rng.uniform(-1, 1, (n, A)).astype(np.float32)
-        f = np.stack([0.5 * np.sin(2 * s[:, 0]) + 0.3 * a[:, 0], 0.4 * np.cos(2 * s[:, 1])], -1)
-        return (s, a, (f + rng.normal(scale=std, size=f.shape)).astype(np.float32),
-                np.full((n, 1), ctx, np.float32))
+        s, a, delta, _ = _toy_data(rng, n, std)
+        return s, a, delta, np.full((n, 1), ctx, np.float32)
 
     @jax.jit
     def fit(ts, s, a, d, ctx, key):
