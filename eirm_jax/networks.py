@@ -61,6 +61,42 @@ class PatchConv(nn.Module):
         return patches @ weights + bias
 
 
+class ChannelPaddedConv(nn.Module):
+    """`nn.Conv(features, (k, k), strides=(s, s), padding=k // 2, dtype=dtype)` with the same
+    parameters ("kernel" (k, k, C_in, C_out), "bias", initialised as nn.Conv's) and the same
+    function, its input channels zero-padded to a multiple of `multiple` (and the kernel's with
+    zeros to match) before the convolution. Half-precision tensor-core convolutions want
+    C_in % 8 == 0: given the encoder's 9 channels (3 stacked RGB frames), cuDNN pads them itself
+    in a kernel of its own, once per convolution of the update (15 % of an update at batch 1,024
+    on an H200, session 32); padded here, the zeros are written by the fusion that makes the
+    input and no such pass runs. The padded channels add exact zeros."""
+
+    features: int
+    kernel_size: int
+    stride: int = 2
+    dtype: jnp.dtype = jnp.float32
+    multiple: int = 8
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, pad, cin = self.kernel_size, self.kernel_size // 2, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (k, k, cin, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        extra = -cin % self.multiple
+        x = jnp.pad(x.astype(self.dtype), ((0, 0), (0, 0), (0, 0), (0, extra)))
+        kernel = jnp.pad(kernel.astype(self.dtype), ((0, 0), (0, 0), (0, extra), (0, 0)))
+        y = jax.lax.conv_general_dilated(x, kernel, (self.stride, self.stride),
+                                         ((pad, pad), (pad, pad)),
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return y + bias.astype(self.dtype)
+
+
+# Encoder's first convolution pads its input channels to this multiple in half precision
+# (`ChannelPaddedConv`); 1 turns the padding off (experiments/bench_augment.py compares both)
+HALF_PRECISION_CHANNEL_MULTIPLE = 8
+
+
 SEED_CONVS = ("none", *config.SEED_CONVS)  # Networks.seed_conv; none: one seed's program
 RANGE_SCALE = 3.0  # m: a rangefinder sector's feature is min(distance / RANGE_SCALE, 1)
 
@@ -83,11 +119,17 @@ class Encoder(nn.Module):
         x = image.reshape((-1, f, h, w, c)).astype(self.dtype) / 255.0
         x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, f * c))  # frames as channels
         k = self.kernel_size
+        multiple = HALF_PRECISION_CHANNEL_MULTIPLE
         for i, ch in enumerate(self.channels):
-            name = f"Conv_{i}"  # nn.Conv's own name in this loop, for both implementations
-            conv = (nn.Conv(ch, (k, k), strides=(2, 2), padding=k // 2, dtype=self.dtype,
-                            name=name) if self.conv_impl == "conv"
-                    else PatchConv(ch, k, 2, self.dtype, name=name))
+            name = f"Conv_{i}"  # nn.Conv's own name in this loop, for every implementation
+            if self.conv_impl != "conv":
+                conv = PatchConv(ch, k, 2, self.dtype, name=name)
+            elif (jnp.dtype(self.dtype).itemsize == 2 and multiple > 1
+                  and x.shape[-1] % multiple):
+                conv = ChannelPaddedConv(ch, k, 2, self.dtype, multiple, name=name)
+            else:
+                conv = nn.Conv(ch, (k, k), strides=(2, 2), padding=k // 2, dtype=self.dtype,
+                               name=name)
             x = nn.leaky_relu(conv(x))
         x = x.reshape((x.shape[0], -1))
         x = nn.Dense(self.latent_size, dtype=self.dtype)(x).astype(jnp.float32)

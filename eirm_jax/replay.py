@@ -138,6 +138,10 @@ class RealBuffer:
         t = self.rows
         idx = jnp.stack([row - jnp.minimum(2, episode_step), row - jnp.minimum(1, episode_step),
                          row], -1) % t  # (B, 3)
+        # materialise the (B, 3) frame indices: they come from the episode-step and n-step
+        # gathers, which XLA would otherwise fuse into the per-pixel frame gather and recompute
+        # for every pixel (experiments/bench_augment.py)
+        idx, env = jax.lax.optimization_barrier((idx, env))
         return self.frames[idx, env[:, None]]  # (B, 3, H, W, 3)
 
     def gather(self, row, env, mask, n_step: int = 1, gamma: float = 1.0,

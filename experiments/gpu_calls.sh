@@ -20,6 +20,7 @@
 #     bash experiments/gpu_calls.sh scenes_sweep   # issue 12: the three cameras on every scene
 #     bash experiments/gpu_calls.sh learner      # issue 12: the learner, fused critics against before
 #     bash experiments/gpu_calls.sh close12      # issue 12: the learner profiled, the rows session 31 missed
+#     bash experiments/gpu_calls.sh augment      # issue 12: the learner's image input, before and after
 #     bash experiments/gpu_calls.sh scaling      # issue 12: env steps/s and frames/s against envs
 #     bash experiments/gpu_calls.sh quick        # issue 12: the camera and the act step only
 #     bash experiments/gpu_calls.sh fused        # issue 12: the fused Pallas camera, tested, timed
@@ -39,7 +40,7 @@ export PYTHONUNBUFFERED=1
 # refuses to overwrite, session 31) and the row files that merge_rows merges whole into this
 # call's JSON. Every call starts without them (what a call keeps comes back in its $OUT, and
 # repro_b takes part 1 from the carried .repro/); the compilation cache stays.
-rm -rf /tmp/w /tmp/fr /tmp/bt /tmp/sc
+rm -rf /tmp/w /tmp/fr /tmp/bt /tmp/sc /tmp/old
 
 # `timeout` that says so in the log when its box runs out (a silent cut lost session 31's
 # 8,192-env env-step row): $1 the box (s), then the command; its exit status is kept
@@ -512,6 +513,30 @@ close12)
     done
   } > "$OUT/log.txt" 2>&1
   ;;
+augment)
+  # issue 12 item 3, about 6 minutes: the learner's image input alone (experiments/
+  # bench_augment.py: session 32's profile had it at the top of an update), then the learner at
+  # batch 1,024 with the code of BASE (default 1bb70af, before the frame indices were
+  # materialised) and with today's, and today's at batch 32 with 1 and 3 seeds
+  {
+    export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
+    echo "== bench_augment"; boxed 150 python experiments/bench_augment.py --batch 32,1024 \
+      --json "$OUT/bench_augment.json"
+    mkdir -p /tmp/bt /tmp/old
+    git archive "${BASE:-1bb70af}" eirm_jax envs xml experiments | tar -x -C /tmp/old
+    echo "== bench_train, batch 1024, 1 seed, at ${BASE:-1bb70af}"
+    ( cd /tmp/old && export PYTHONPATH=/tmp/site:/tmp/old && train_rows 120 \
+      experiments/bench_train.py 1024 1 "$OUT/bench_train_base.json" )
+    echo "== bench_train, batch 1024, 1 seed"; train_rows 120 experiments/bench_train.py \
+      1024 1 /tmp/bt/b1024_s1.json
+    merge_rows /tmp/bt "$OUT/bench_train_augment.json"
+    for seeds in 1 3; do
+      echo "== bench_train, batch 32, $seeds seed(s)"; train_rows 90 experiments/bench_train.py \
+        32 $seeds /tmp/bt/b32_s$seeds.json
+      merge_rows /tmp/bt "$OUT/bench_train_augment.json"
+    done
+  } > "$OUT/log.txt" 2>&1
+  ;;
 learner)
   # issue 12 item 3: gradient samples/s at the paper's networks and 128 x 160, bfloat16 (the GPU
   # preset's encoder), batch 256 with 1 and 3 seeds vmapped (profiled), batch 1,024 with one;
@@ -547,7 +572,7 @@ quick)
   } > "$OUT/log.txt" 2>&1
   ;;
 *)
-  echo "usage: $0 close12|learner_sweep|seeds_sweep|short12|h100_rows|h100_min|camera_sweep|scenes_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
+  echo "usage: $0 close12|augment|learner_sweep|seeds_sweep|short12|h100_rows|h100_min|camera_sweep|scenes_sweep|repro|repro_a|repro_b|camera_env|canteen|multiscene|mbpo|camera|bench|learner|scaling|quick|fused|fused_rows" >&2; exit 2
   ;;
 esac
 tail -30 "$OUT/log.txt"

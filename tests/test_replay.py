@@ -223,3 +223,24 @@ def test_the_rangefinder_ring_is_stored_and_sampled_with_its_row():
         plain.add(**row, ranges=jnp.zeros((envs, rays)))
     with pytest.raises(ValueError, match="ranges must be given exactly when"):
         buf.add(**row)
+
+
+def test_random_shift_is_an_edge_padded_crop_per_sample():
+    """DrQ's shift against NumPy: each sample's output is np.pad(edge) of its frames cropped at
+    one offset in [0, 2 pad]^2, the same for its three frames; offsets differ across samples."""
+    from eirm_jax.networks import random_shift
+
+    pad, b, h, w = 2, 16, 7, 9
+    images = np.random.default_rng(0).integers(0, 256, (b, 3, h, w, 3)).astype(np.uint8)
+    out = np.asarray(random_shift(jax.random.PRNGKey(3), jnp.asarray(images), pad))
+    assert out.shape == images.shape and out.dtype == np.uint8
+    offsets = []
+    for i in range(b):
+        padded = np.pad(images[i], ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+        found = [(oy, ox) for oy in range(2 * pad + 1) for ox in range(2 * pad + 1)
+                 if np.array_equal(out[i], padded[:, oy:oy + h, ox:ox + w])]
+        assert found, f"sample {i} is no edge-padded crop of its frames"
+        offsets.append(found[0])
+    assert len(set(offsets)) > 3, offsets
+    assert np.array_equal(np.asarray(random_shift(jax.random.PRNGKey(3), jnp.asarray(images), 0)),
+                          images)

@@ -9,6 +9,7 @@ the rest of the iteration does not depend on --seed-conv)."""
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -114,6 +115,38 @@ def test_patch_conv_encoder_is_the_conv_encoder(kernel_size):
             np.testing.assert_allclose(g, r, rtol=2e-4, atol=2e-5)
     z = jax.vmap(conv.apply)(params, images)
     assert not np.allclose(z[0], z[1])  # two distinct parameter sets
+
+
+def test_channel_padded_first_conv_is_the_conv_encoder(monkeypatch):
+    """In bfloat16 the encoder's first convolution pads its 9 input channels to 16
+    (`ChannelPaddedConv`): against nn.Conv (the padding turned off) the same parameters, z and
+    parameter gradients, vmapped over two parameter sets and under the unrolled seed conv."""
+    from eirm_jax import networks
+
+    images = jax.random.randint(jax.random.PRNGKey(0), (2, 3, 3, 11, 14, 3), 0, 256
+                                ).astype(np.uint8)
+    enc = networks.Encoder((8, 6, 5), 7, dtype=jnp.bfloat16, kernel_size=5)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+
+    def loss(p, x):
+        return (enc.apply(p, x).astype(jnp.float32) ** 2).sum()
+
+    def run(multiple):
+        monkeypatch.setattr(networks, "HALF_PRECISION_CHANNEL_MULTIPLE", multiple)
+        params = jax.vmap(enc.init, in_axes=(0, None))(keys, images[0])
+        hlo = jax.jit(enc.apply).lower(jax.tree.map(lambda v: v[0], params), images[0]).as_text()
+        return params, jax.vmap(enc.apply)(params, images), jax.vmap(jax.grad(loss))(params,
+                                                                                   images), hlo
+
+    plain, padded = run(1), run(8)
+    assert jax.tree.all(jax.tree.map(np.array_equal, plain[0], padded[0]))  # same init
+    assert "tensor<5x5x16x8xbf16>" in padded[3]  # the first kernel padded to 16 channels
+    assert "tensor<5x5x16x8xbf16>" not in plain[3]
+    for r, g in zip(jax.tree.leaves(plain[1:3]), jax.tree.leaves(padded[1:3])):
+        np.testing.assert_allclose(np.asarray(g, np.float32), np.asarray(r, np.float32),
+                                   rtol=2e-2, atol=2e-2)
+    assert not np.allclose(np.asarray(padded[1][0], np.float32),
+                           np.asarray(padded[1][1], np.float32))
 
 
 def test_bad_conv_impl_is_refused():
