@@ -516,21 +516,22 @@ close12)
 augment)
   # issue 12 item 3, about 6 minutes: the learner's image input alone (experiments/
   # bench_augment.py: session 32's profile had it at the top of an update), then the learner at
-  # batch 1,024 with the code of BASE (default 1bb70af, before the frame indices were
-  # materialised) and with today's, and today's at batch 32 with 1 and 3 seeds
+  # batch 1,024 with today's code and with the code of BASE (default 1bb70af, before the frame
+  # indices were materialised and the first conv's channels padded), then today's at batch 32
+  # with 3 and 1 seeds; each row's JSON written as it ends (a call cut short keeps the rows)
   {
     export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-    echo "== bench_augment"; boxed 150 python experiments/bench_augment.py --batch 32,1024 \
-      --json "$OUT/bench_augment.json"
+    echo "== bench_augment"; boxed 120 python experiments/bench_augment.py --batch 32,1024 \
+      --repeats 5 --json "$OUT/bench_augment.json"
     mkdir -p /tmp/bt /tmp/old
-    git archive "${BASE:-1bb70af}" eirm_jax envs xml experiments | tar -x -C /tmp/old
-    echo "== bench_train, batch 1024, 1 seed, at ${BASE:-1bb70af}"
-    ( cd /tmp/old && export PYTHONPATH=/tmp/site:/tmp/old && train_rows 120 \
-      experiments/bench_train.py 1024 1 "$OUT/bench_train_base.json" )
-    echo "== bench_train, batch 1024, 1 seed"; train_rows 120 experiments/bench_train.py \
+    echo "== bench_train, batch 1024, 1 seed"; train_rows 110 experiments/bench_train.py \
       1024 1 /tmp/bt/b1024_s1.json
     merge_rows /tmp/bt "$OUT/bench_train_augment.json"
-    for seeds in 1 3; do
+    git archive "${BASE:-1bb70af}" eirm_jax envs xml experiments | tar -x -C /tmp/old
+    echo "== bench_train, batch 1024, 1 seed, at ${BASE:-1bb70af}"
+    ( cd /tmp/old && export PYTHONPATH=/tmp/site:/tmp/old && train_rows 110 \
+      experiments/bench_train.py 1024 1 "$OUT/bench_train_base.json" )
+    for seeds in 3 1; do
       echo "== bench_train, batch 32, $seeds seed(s)"; train_rows 90 experiments/bench_train.py \
         32 $seeds /tmp/bt/b32_s$seeds.json
       merge_rows /tmp/bt "$OUT/bench_train_augment.json"
