@@ -147,6 +147,13 @@ def test_channel_padded_first_conv_is_the_conv_encoder(monkeypatch):
                                    rtol=2e-2, atol=2e-2)
     assert not np.allclose(np.asarray(padded[1][0], np.float32),
                            np.asarray(padded[1][1], np.float32))
+    # the GPU preset's three seeds: one padded encoder per seed (seed_conv="unrolled")
+    unrolled = networks.make_networks((8, 6, 5), 7, (16,), encoder_dtype="bfloat16",
+                                      seed_conv="unrolled")
+    got = jax.jit(jax.vmap(unrolled.encode))(padded[0], images)
+    for i in range(2):
+        np.testing.assert_allclose(np.asarray(got[i], np.float32),
+                                   np.asarray(padded[1][i], np.float32), rtol=2e-2, atol=2e-2)
 
 
 def test_bad_conv_impl_is_refused():
