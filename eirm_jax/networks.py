@@ -32,6 +32,16 @@ from eirm_jax import config
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
+def _conv_params(module: nn.Module, cin: int):
+    """nn.Conv's parameters, declared in `module` (a compact one with `kernel_size` and
+    `features`): "kernel" (k, k, C_in, C_out) lecun-normal and "bias" zeros, float32."""
+    k = module.kernel_size
+    kernel = module.param("kernel", nn.initializers.lecun_normal(), (k, k, cin, module.features),
+                          jnp.float32)
+    bias = module.param("bias", nn.initializers.zeros_init(), (module.features,), jnp.float32)
+    return kernel, bias
+
+
 class PatchConv(nn.Module):
     """`nn.Conv(features, (k, k), strides=(s, s), padding=k // 2)` computed as its patches
     (`lax.conv_general_dilated_patches`, which holds no parameters) times the kernel as one
@@ -48,9 +58,7 @@ class PatchConv(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k, pad, cin = self.kernel_size, self.kernel_size // 2, x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                            (k, k, cin, self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        kernel, bias = _conv_params(self, cin)
         x, kernel, bias = (a.astype(self.dtype) for a in (x, kernel, bias))
         # (N, H', W', C_in * k * k), the feature axis ordered (C_in, kh, kw); a copy, so the
         # highest precision keeps float32 inputs exact (TF32 would round them)
@@ -79,10 +87,8 @@ class ChannelPaddedConv(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        k, pad, cin = self.kernel_size, self.kernel_size // 2, x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                            (k, k, cin, self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        pad, cin = self.kernel_size // 2, x.shape[-1]
+        kernel, bias = _conv_params(self, cin)
         extra = -cin % self.multiple
         x = jnp.pad(x.astype(self.dtype), ((0, 0), (0, 0), (0, 0), (0, extra)))
         kernel = jnp.pad(kernel.astype(self.dtype), ((0, 0), (0, 0), (0, extra), (0, 0)))
