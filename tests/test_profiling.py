@@ -5,6 +5,8 @@ kernel's name (`_3`) matched to its fusion (`.3`), never to a fusion whose name 
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from experiments.profiling import fusion_sources, kernel_sources  # noqa: E402
 
@@ -139,3 +141,21 @@ def test_the_benchmarks_comma_list_flags_parse_and_refuse_in_one_line(capsys):
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert err.endswith(f"error: argument {flag}: {flag}='fft' is invalid; allowed: "
                             f"comma-separated names from {allowed}"), err
+
+
+def test_bench_augment_variants_compute_the_librarys_batch(tmp_path):
+    """bench_augment.py's variants (the code before session 32, the shift as index gathers)
+    draw the library's images exactly, at a tiny size; an unknown variant is refused."""
+    import json
+
+    from experiments import bench_augment
+
+    out = tmp_path / "rows.json"
+    bench_augment.main(["--batch", "4", "--height", "6", "--width", "8", "--rows", "8",
+                        "--envs", "2", "--pad", "1", "--repeats", "1", "--no-encoder",
+                        "--variants", "library,fused_indices,take", "--json", str(out)])
+    rows = json.loads(out.read_text())
+    assert [r["variant"] for r in rows] == ["library", "fused_indices", "take"]
+    assert all(r["equal_to_first"] and r["samples_per_s"] > 0 for r in rows)
+    with pytest.raises(SystemExit):
+        bench_augment.main(["--variants", "library,nope"])
