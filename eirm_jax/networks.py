@@ -121,9 +121,7 @@ class Encoder(nn.Module):
             raise ValueError(f"Encoder.conv_impl={self.conv_impl!r} is invalid; allowed: "
                              + ", ".join(config.CONV_IMPLS))
         lead = image.shape[:-4]
-        f, h, w, c = image.shape[-4:]
-        x = image.reshape((-1, f, h, w, c)).astype(self.dtype) / 255.0
-        x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, f * c))  # frames as channels
+        x = frames_as_channels(image, self.dtype)
         k = self.kernel_size
         multiple = HALF_PRECISION_CHANNEL_MULTIPLE
         for i, ch in enumerate(self.channels):
@@ -141,6 +139,14 @@ class Encoder(nn.Module):
         x = nn.Dense(self.latent_size, dtype=self.dtype)(x).astype(jnp.float32)
         z = nn.tanh(nn.LayerNorm()(x))
         return z.reshape(lead + (self.latent_size,))
+
+
+def frames_as_channels(image: jax.Array, dtype) -> jax.Array:
+    """The encoder's input: uint8 (..., F, H, W, C) frames -> (N, H, W, F * C) in `dtype`,
+    scaled to [0, 1], the frames as channels (oldest first)."""
+    f, h, w, c = image.shape[-4:]
+    x = image.reshape((-1, f, h, w, c)).astype(dtype) / 255.0
+    return jnp.moveaxis(x, 1, 3).reshape((-1, h, w, f * c))
 
 
 class MLP(nn.Module):

@@ -133,15 +133,18 @@ class RealBuffer:
         """Oldest sampleable row age: rows k-2 .. k+1 must all still be in the ring."""
         return jnp.minimum(self.count - 1, self.rows - 3)
 
+    def _frame_rows(self, row, episode_step):
+        """(B, 3) ring rows of the frames of the observation at `row`: row-2, row-1, row,
+        clamped to the episode."""
+        return jnp.stack([row - jnp.minimum(2, episode_step), row - jnp.minimum(1, episode_step),
+                          row], -1) % self.rows
+
     def _stack(self, row, env, episode_step):
         """Frames of the observation at `row`: rows row-2, row-1, row clamped to the episode."""
-        t = self.rows
-        idx = jnp.stack([row - jnp.minimum(2, episode_step), row - jnp.minimum(1, episode_step),
-                         row], -1) % t  # (B, 3)
         # materialise the (B, 3) frame indices: they come from the episode-step and n-step
         # gathers, which XLA would otherwise fuse into the per-pixel frame gather and recompute
         # for every pixel (experiments/bench_augment.py)
-        idx, env = jax.lax.optimization_barrier((idx, env))
+        idx, env = jax.lax.optimization_barrier((self._frame_rows(row, episode_step), env))
         return self.frames[idx, env[:, None]]  # (B, 3, H, W, 3)
 
     def gather(self, row, env, mask, n_step: int = 1, gamma: float = 1.0,

@@ -19,7 +19,8 @@ hundreds of G bytes/s. The variants (`VARIANTS`):
 Then the encoder alone (`bench_encoder`): forward and gradients in bfloat16 with its first
 convolution's 9 input channels padded to 16 in the library's way, and not.
 
-Every variant is checked equal to `library` on the same draw before it is timed. Each row is the
+Every variant is checked equal to the first one named (`library` by default) on the same draw
+before it is timed. Each row is the
 median of `--repeats` timed calls after a warm-up call. Prints a Markdown table.
 """
 
@@ -36,16 +37,13 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from eirm_jax import replay  # noqa: E402
-from eirm_jax.networks import random_shift  # noqa: E402
+from eirm_jax.networks import frames_as_channels, random_shift  # noqa: E402
 from experiments.profiling import timed  # noqa: E402
 
 
 def stack_fused_indices(self, row, env, episode_step):
     """`RealBuffer._stack` before session 32 (its indices not materialised)."""
-    t = self.rows
-    idx = jnp.stack([row - jnp.minimum(2, episode_step), row - jnp.minimum(1, episode_step),
-                     row], -1) % t
-    return self.frames[idx, env[:, None]]
+    return self.frames[self._frame_rows(row, episode_step), env[:, None]]
 
 
 def stack_materialised(self, row, env, episode_step):
@@ -94,10 +92,8 @@ def make_buffer(rows: int, envs: int, height: int, width: int, seed: int = 0):
 def pipeline(variant: str, batch: int, pad: int):
     stack, shift = VARIANTS[variant]
 
-    def encoder_input(images):  # Encoder.__call__'s first lines, at the GPU preset's dtype
-        b, f, h, w, c = images.shape
-        x = images.astype(jnp.bfloat16) / 255.0
-        return jnp.moveaxis(x, 1, 3).reshape((b, h, w, f * c))
+    def encoder_input(images):  # the encoder's input, at the GPU preset's dtype
+        return frames_as_channels(images, jnp.bfloat16)
 
     def run(buf, rng):
         k_batch, k_aug, k_aug_next = jax.random.split(rng, 3)
